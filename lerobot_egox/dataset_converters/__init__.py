@@ -1,0 +1,1 @@
+"""Converters of external human and robot recordings into EgoX datasets."""
