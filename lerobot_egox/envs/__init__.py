@@ -1,1 +1,12 @@
-"""EgoX MuJoCo simulation: embodiments, Sort and Scoop tasks, controllers, experts, the LeRobot env config."""
+"""EgoX MuJoCo simulation: embodiments, Sort and Scoop tasks, controllers, experts, the LeRobot env config.
+
+Importing this package is cheap: it registers the Gymnasium ids and the LeRobot env type ``egox``; MuJoCo models
+are built lazily when an env is made.
+"""
+
+from lerobot_egox.envs.configuration_egox import EgoXEnvConfig
+from lerobot_egox.envs.registration import register_all
+
+register_all()
+
+__all__ = ["EgoXEnvConfig"]

@@ -1,0 +1,74 @@
+"""The LeRobot env config ``egox``: ``lerobot-eval --env.type=egox --env.embodiment=... --env.task=...``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_egox import layout
+from lerobot_egox.envs.registration import EMBODIMENT_NAMES, TASK_NAMES, VARIANTS, gym_id
+
+
+@EnvConfig.register_subclass("egox")
+@dataclass
+class EgoXEnvConfig(EnvConfig):
+    """An EgoX MuJoCo task: one embodiment, one task (``sort`` or ``scoop``), one variant (``id`` or ``ood``).
+
+    Observations follow the EgoX layout: ``pixels/main`` (egocentric RGB), ``agent_pos`` (``observation.state``),
+    ``state_mask``, ``action_mask`` and ``embodiment_id``; actions are EgoX ``action`` vectors.
+    ``episode_length`` 0 means the task's default length.
+    """
+
+    embodiment: str = "xarm7"
+    task: str | None = "sort"
+    variant: str = "id"
+    image_size: tuple[int, int] = layout.DEFAULT_IMAGE_SIZE
+    episode_length: int = 0
+    fps: int = layout.FPS
+    render_mode: str = "rgb_array"
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            ACTION: ACTION,
+            "agent_pos": OBS_STATE,
+            "pixels/main": f"{OBS_IMAGES}.main",
+            "state_mask": layout.STATE_MASK_KEY,
+            "action_mask": layout.ACTION_MASK_KEY,
+            "embodiment_id": layout.EMBODIMENT_ID_KEY,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        for what, value, known in (
+            ("embodiment", self.embodiment, EMBODIMENT_NAMES),
+            ("task", self.task, TASK_NAMES),
+            ("variant", self.variant, VARIANTS),
+        ):
+            if value not in known:
+                raise ValueError(f"env.{what}={value!r} is not one of {list(known)}")
+        if self.fps != layout.FPS:
+            raise ValueError(f"env.fps must be the EgoX fps {layout.FPS}, got {self.fps}")
+        height, width = (int(v) for v in self.image_size)
+        self.image_size = (height, width)
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(layout.ACTION.size,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(layout.STATE.size,)),
+            "pixels/main": PolicyFeature(type=FeatureType.VISUAL, shape=(height, width, 3)),
+            "state_mask": PolicyFeature(type=FeatureType.STATE, shape=(layout.STATE.size,)),
+            "action_mask": PolicyFeature(type=FeatureType.STATE, shape=(layout.ACTION.size,)),
+            "embodiment_id": PolicyFeature(type=FeatureType.STATE, shape=(1,)),
+        }
+
+    @property
+    def gym_id(self) -> str:
+        return gym_id(self.embodiment, self.task, self.variant)
+
+    @property
+    def gym_kwargs(self) -> dict:
+        kwargs = {"image_size": self.image_size, "render_mode": self.render_mode}
+        if self.episode_length:
+            kwargs["max_episode_steps"] = self.episode_length
+        return kwargs

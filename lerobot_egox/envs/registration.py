@@ -1,0 +1,31 @@
+"""Names of the simulated embodiments, tasks and variants, and their Gymnasium ids (cheap to import)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+EMBODIMENT_NAMES: tuple[str, ...] = ("xarm7",)
+TASK_NAMES: tuple[str, ...] = ("sort", "scoop")
+VARIANTS: tuple[str, ...] = ("id", "ood")
+DEFAULT_EPISODE_STEPS = {"sort": 300, "scoop": 450}  # at layout.FPS (15 Hz): 20 s and 30 s
+ENTRY_POINT = "lerobot_egox.envs.egox_env:EgoXEnv"
+
+
+def gym_id(embodiment: str, task: str, variant: str) -> str:
+    """The registered Gymnasium id, e.g. ``egox/xarm7-sort-id-v0``."""
+    return f"egox/{embodiment}-{task}-{variant}-v0"
+
+
+def register_all() -> None:
+    """Register every (embodiment, task, variant) with Gymnasium; idempotent."""
+    for embodiment in EMBODIMENT_NAMES:
+        for task in TASK_NAMES:
+            for variant in VARIANTS:
+                env_id = gym_id(embodiment, task, variant)
+                if env_id not in gym.registry:
+                    gym.register(
+                        env_id,
+                        entry_point=ENTRY_POINT,
+                        max_episode_steps=DEFAULT_EPISODE_STEPS[task],
+                        kwargs={"embodiment": embodiment, "task": task, "variant": variant},
+                    )

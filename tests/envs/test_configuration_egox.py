@@ -1,0 +1,36 @@
+import gymnasium as gym
+import pytest
+from lerobot.envs.configs import EnvConfig
+
+from lerobot_egox import layout
+from lerobot_egox.envs import EgoXEnvConfig
+from lerobot_egox.envs.registration import EMBODIMENT_NAMES, TASK_NAMES, VARIANTS, gym_id
+
+
+def test_registered_choice_and_fields():
+    cls = EnvConfig.get_choice_class("egox")
+    assert cls is EgoXEnvConfig
+    cfg = EgoXEnvConfig(embodiment="xarm7", task="scoop", variant="ood", image_size=(64, 80), episode_length=7)
+    assert cfg.type == "egox"
+    assert cfg.gym_id == "egox/xarm7-scoop-ood-v0" and cfg.gym_id in gym.registry
+    assert cfg.features["pixels/main"].shape == (64, 80, 3)
+    assert cfg.features["agent_pos"].shape == (layout.STATE.size,)
+    assert cfg.features["action"].shape == (layout.ACTION.size,)
+    assert cfg.gym_kwargs["max_episode_steps"] == 7
+    assert set(cfg.features) <= set(cfg.features_map)
+    assert cfg.fps == layout.FPS
+
+
+def test_every_combination_is_registered():
+    for emb in EMBODIMENT_NAMES:
+        for task in TASK_NAMES:
+            for variant in VARIANTS:
+                assert gym_id(emb, task, variant) in gym.registry
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("embodiment", "robby"), ("task", "juggle"), ("variant", "hard"), ("fps", 30)]
+)
+def test_bad_values_raise(field, value):
+    with pytest.raises(ValueError, match=field):
+        EgoXEnvConfig(**{field: value})
