@@ -5,4 +5,4 @@ Importing this package registers the LeRobot policy types ``mxt_plus`` and ``mxt
 
 __version__ = "0.1.0"
 
-from lerobot_egox import envs, policies  # noqa: E402,F401  (registration side effects)
+from lerobot_egox import envs, policies  # noqa: F401  (registration side effects)

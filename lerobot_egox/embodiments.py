@@ -113,9 +113,10 @@ def _sided(sides: tuple[str, ...], names: tuple[str, ...]) -> tuple[str, ...]:
 _FINGERTIPS = ("thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip")
 _G1_ARM = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")
 _G1_HAND = ("thumb_yaw", "thumb_pitch", "index", "middle", "ring", "pinky")
-_LEAP = tuple(
-    f"{finger}_{joint}" for finger in ("index", "middle", "ring") for joint in ("mcp", "rot", "pip", "dip")
-) + ("thumb_cmc", "thumb_axl", "thumb_mcp", "thumb_ipl")
+_LEAP = (
+    *(f"{finger}_{joint}" for finger in ("index", "middle", "ring") for joint in ("mcp", "rot", "pip", "dip")),
+    *("thumb_cmc", "thumb_axl", "thumb_mcp", "thumb_ipl"),
+)
 _GO1_LEGS = tuple(f"{leg}_{j}" for leg in ("FR", "FL", "RR", "RL") for j in ("hip", "thigh", "calf"))
 
 EMBODIMENTS: dict[str, EmbodimentSpec] = {
@@ -143,7 +144,12 @@ EMBODIMENTS: dict[str, EmbodimentSpec] = {
             id=2,
             handedness=BIMANUAL,
             keypoint_names=("finger_a_contact", "finger_b_contact"),
-            joint_names=("torso_1", "torso_2", "torso_3", *_sided(("left", "right"), tuple(f"arm_{i}" for i in range(1, 7)))),
+            joint_names=(
+                "torso_1",
+                "torso_2",
+                "torso_3",
+                *_sided(("left", "right"), tuple(f"arm_{i}" for i in range(1, 7))),
+            ),
             ee_joint_names=("left_gripper", "right_gripper"),
             body_pose_action=True,
             description="Galaxea R1 Lite: planar mobile base (body pose), 3-joint torso, two 6-DoF arms, grippers.",

@@ -137,7 +137,7 @@ def chunk_relative(chunk: np.ndarray) -> np.ndarray:
 def gravity_aligned_frame(
     world_from_camera: np.ndarray,
     camera_forward: np.ndarray,
-    world_up: np.ndarray = np.array([0.0, 0.0, 1.0]),
+    world_up: tuple[float, float, float] = (0.0, 0.0, 1.0),
 ) -> np.ndarray:
     """The F_u pose in the world for a camera pose: origin at the camera, z = world up, x = camera forward
     projected onto the horizontal plane, y = z x x (left).

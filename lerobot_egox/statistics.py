@@ -1,0 +1,100 @@
+"""Per-embodiment statistics over valid dimensions only, stored so that LeRobot's dataset merging keeps them exact.
+
+For each embodiment ``e`` the writer adds three top-level entries to ``meta/stats.json``:
+
+- ``observation.state@e`` and ``action@e``: ``mean``/``std`` over all frames of ``e`` of the stored values, whose
+  masked entries are 0, and ``min``/``max`` over valid entries only; ``count`` is the number of frames of ``e``.
+- ``observation.state_mask@e`` and ``observation.action_mask@e``: the same for the masks, so their ``mean`` is the
+  per-dimension fraction of valid frames.
+
+LeRobot's aggregation (count-weighted means and the parallel variance formula) merges these exactly, and the
+valid-only statistics follow from them: ``mean_valid = mean / f`` and ``E_valid[x^2] = (std^2 + mean^2) / f`` with
+``f`` the valid fraction. :func:`valid_stats` does that; use it, not the raw entries.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lerobot_egox import layout
+
+MIN_STD = 1e-6
+
+
+class RunningStats:
+    """Accumulates the stored-form statistics of one feature for one embodiment, frame by frame."""
+
+    def __init__(self, size: int) -> None:
+        self.count = 0
+        self.total = np.zeros(size)
+        self.total_sq = np.zeros(size)
+        self.valid = np.zeros(size)
+        self.min = np.full(size, np.inf)
+        self.max = np.full(size, -np.inf)
+
+    def update(self, values: np.ndarray, mask: np.ndarray) -> None:
+        """Add one frame: ``values`` with masked entries already 0, ``mask`` 0/1."""
+        self.count += 1
+        self.total += values
+        self.total_sq += values.astype(np.float64) ** 2
+        self.valid += mask
+        valid = mask > 0
+        self.min[valid] = np.minimum(self.min[valid], values[valid])
+        self.max[valid] = np.maximum(self.max[valid], values[valid])
+
+    def to_stats(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """``(value_stats, mask_stats)`` in the stored form described in the module docstring."""
+        n = max(self.count, 1)
+        mean = self.total / n
+        std = np.sqrt(np.maximum(self.total_sq / n - mean**2, 0.0))
+        never = self.valid == 0
+        value_stats = {
+            "mean": mean,
+            "std": std,
+            "min": np.where(never, 0.0, self.min),
+            "max": np.where(never, 0.0, self.max),
+            "count": np.array([self.count]),
+        }
+        frac = self.valid / n
+        mask_stats = {
+            "mean": frac,
+            "std": np.sqrt(frac * (1 - frac)),
+            "min": np.where(self.valid == self.count, 1.0, 0.0),
+            "max": np.where(never, 0.0, 1.0),
+            "count": np.array([self.count]),
+        }
+        return value_stats, mask_stats
+
+
+def embodiments_in_stats(stats: dict) -> list[str]:
+    """Names of the embodiments that have per-embodiment statistics in a stats dict."""
+    prefix = f"{layout.STATE_KEY}@"
+    return sorted(key[len(prefix) :] for key in stats if key.startswith(prefix))
+
+
+def valid_stats(stats: dict, feature_key: str, embodiment: str, min_std: float = MIN_STD) -> dict[str, np.ndarray]:
+    """Valid-only ``mean``, ``std`` (at least ``min_std``), ``min``, ``max`` and per-dimension ``valid_count``
+    of ``observation.state`` or ``action`` for one embodiment. Dimensions never valid get mean 0 and std 1."""
+    value_key = layout.embodiment_stats_key(feature_key, embodiment)
+    mask_key = layout.embodiment_stats_key(layout.MASK_KEYS[feature_key], embodiment)
+    if value_key not in stats or mask_key not in stats:
+        known = embodiments_in_stats(stats)
+        raise KeyError(
+            f"no per-embodiment statistics {value_key!r} / {mask_key!r}; the dataset has them for {known}. "
+            "Write EgoX datasets with EgoXDatasetWriter (or an egox-convert command) so they are present."
+        )
+    values, masks = stats[value_key], stats[mask_key]
+    mean, std = np.asarray(values["mean"], np.float64), np.asarray(values["std"], np.float64)
+    frac = np.asarray(masks["mean"], np.float64)
+    count = float(np.asarray(values["count"]).reshape(-1)[0])
+    safe = np.where(frac > 0, frac, 1.0)
+    valid_mean = mean / safe
+    valid_var = np.maximum((std**2 + mean**2) / safe - valid_mean**2, 0.0)
+    never = frac <= 0
+    return {
+        "mean": np.where(never, 0.0, valid_mean).astype(np.float32),
+        "std": np.where(never, 1.0, np.maximum(np.sqrt(valid_var), min_std)).astype(np.float32),
+        "min": np.asarray(values["min"], np.float32),
+        "max": np.asarray(values["max"], np.float32),
+        "valid_count": np.rint(frac * count).astype(np.int64),
+    }
