@@ -1,0 +1,209 @@
+"""Configurations of MXT+ (``--policy.type=mxt_plus``) and its no-dreaming ablation MXT (``--policy.type=mxt``).
+
+Model sizes come from a preset (``small``: a from-scratch CNN and a narrow trunk that train fast on a laptop CPU;
+``paper``: a ResNet18-class backbone, width 192, 4 + 4 layers). Any size field set explicitly overrides the preset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import PreTrainedConfig
+from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.optim import AdamWConfig
+
+from lerobot_egox import layout
+from lerobot_egox.embodiments import EMBODIMENTS
+
+PRESETS: dict[str, dict[str, int | str]] = {
+    "small": {
+        "image_backbone": "small_cnn",
+        "dim_model": 64,
+        "n_heads": 4,
+        "dim_feedforward": 128,
+        "n_encoder_layers": 2,
+        "n_decoder_layers": 2,
+        "n_image_tokens": 4,
+        "n_state_tokens": 1,
+        "n_output_tokens": 4,
+        "expert_hidden_dim": 256,
+    },
+    "paper": {
+        "image_backbone": "resnet18",
+        "dim_model": 192,
+        "n_heads": 8,
+        "dim_feedforward": 768,
+        "n_encoder_layers": 4,
+        "n_decoder_layers": 4,
+        "n_image_tokens": 16,
+        "n_state_tokens": 4,
+        "n_output_tokens": 16,
+        "expert_hidden_dim": 512,
+    },
+}
+IMAGE_BACKBONES = ("small_cnn", "resnet18")
+DREAM_IMAGE_SOURCE = "image"
+DREAM_STATE_SOURCES = ("robot_joints", "ee_joints")
+DREAM_TARGETS = ("latent", "state")
+MISSING_MODALITY_MODES = ("mask", "placeholder")
+EGOX_INPUTS = (layout.STATE_KEY, layout.STATE_MASK_KEY, layout.ACTION_MASK_KEY, layout.EMBODIMENT_ID_KEY)
+
+
+@PreTrainedConfig.register_subclass("mxt_plus")
+@dataclass
+class MXTPlusConfig(PreTrainedConfig):
+    """MXT+: per-(embodiment, modality) tokenizers, a shared encoder-decoder trunk, per-(embodiment, action modality)
+    MLP experts, and embodiment dreaming (future embodiment latents supervised by EMA teachers).
+
+    ``embodiments`` is filled from the training dataset's per-embodiment statistics; finetuning on a dataset with a
+    new embodiment appends it (fresh tokenizers and experts). ``action_loss_weights`` maps an action slot name
+    (``right_ee_pose``) or ``<embodiment>.<slot>`` to its loss weight (default 1). ``missing_modality`` chooses how
+    a missing observation modality enters the trunk: excluded by a boolean attention mask, or replaced by a
+    learned placeholder token. ``dream_target`` is ``latent`` (cosine + beta * smooth-L1 of norms against EMA
+    teacher latents) or ``state`` (smooth-L1 against the future normalised joint state).
+    """
+
+    n_obs_steps: int = 1
+    chunk_size: int = 30
+    n_action_steps: int = 10
+    temporal_ensemble_coeff: float | None = None
+
+    # State and action are normalised inside the policy, per embodiment, over valid dimensions only.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    # Size preset: "small" (fast on CPU) or "paper" (ResNet18-class backbone, width 192, 4 + 4 layers).
+    preset: str = "small"
+    # Size fields left unset take the preset's value.
+    image_backbone: str | None = None
+    dim_model: int | None = None
+    n_heads: int | None = None
+    dim_feedforward: int | None = None
+    n_encoder_layers: int | None = None
+    n_decoder_layers: int | None = None
+    n_image_tokens: int | None = None
+    n_state_tokens: int | None = None
+    n_output_tokens: int | None = None
+    expert_hidden_dim: int | None = None
+    dropout: float = 0.1
+    shared_image_backbone: bool = False
+    missing_modality: str = "mask"
+    embodiment_token: bool = True
+
+    # Embodiments with tokenizers and experts; filled from the dataset's per-embodiment statistics.
+    embodiments: list[str] = field(default_factory=list)
+    action_loss_weights: dict[str, float] = field(default_factory=dict)
+
+    dreaming: bool = True
+    # Future frame offsets K whose embodiment latents the dreaming expert predicts.
+    dream_offsets: list[int] = field(default_factory=lambda: [5, 10])
+    dream_sources: list[str] = field(default_factory=lambda: [DREAM_IMAGE_SOURCE, *DREAM_STATE_SOURCES])
+    dream_target: str = "latent"
+    dream_loss_weight: float = 0.5
+    dream_beta: float = 0.1
+    # EMA teacher decay alpha: teacher <- alpha * teacher + (1 - alpha) * student after each optimizer step.
+    ema_decay: float = 0.99
+
+    optimizer_lr: float = 3e-4
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 10.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of {sorted(PRESETS)}")
+        for name, value in PRESETS[self.preset].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        if self.image_backbone not in IMAGE_BACKBONES:
+            raise ValueError(f"image_backbone must be one of {IMAGE_BACKBONES}, got {self.image_backbone!r}")
+        if self.dim_model % self.n_heads:
+            raise ValueError(f"dim_model {self.dim_model} must be divisible by n_heads {self.n_heads}")
+        if self.missing_modality not in MISSING_MODALITY_MODES:
+            raise ValueError(f"missing_modality must be one of {MISSING_MODALITY_MODES}, got {self.missing_modality!r}")
+        if self.n_obs_steps != 1:
+            raise ValueError(f"MXT+ uses one observation step; got n_obs_steps={self.n_obs_steps}")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(f"n_action_steps {self.n_action_steps} exceeds chunk_size {self.chunk_size}")
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps > 1:
+            raise ValueError("temporal ensembling queries the policy every step: set --policy.n_action_steps=1")
+        unknown = set(self.embodiments) - set(EMBODIMENTS)
+        if unknown:
+            raise ValueError(f"embodiments {sorted(unknown)} are not in the registry {sorted(EMBODIMENTS)}")
+        if self.dreaming:
+            self._validate_dreaming()
+
+    def _validate_dreaming(self) -> None:
+        offsets = list(self.dream_offsets)
+        if not offsets or any(k <= 0 for k in offsets) or sorted(set(offsets)) != offsets:
+            raise ValueError(f"dream_offsets must be increasing positive frame offsets, got {offsets}")
+        allowed = (DREAM_IMAGE_SOURCE, *DREAM_STATE_SOURCES)
+        if not self.dream_sources or set(self.dream_sources) - set(allowed):
+            raise ValueError(f"dream_sources must be a non-empty subset of {allowed}, got {self.dream_sources}")
+        if self.dream_target not in DREAM_TARGETS:
+            raise ValueError(f"dream_target must be one of {DREAM_TARGETS}, got {self.dream_target!r}")
+        if not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1), got {self.ema_decay}")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        """Check that the inputs are an EgoX dataset's; say what to do otherwise."""
+        inputs = self.input_features or {}
+        missing = [key for key in EGOX_INPUTS if key not in inputs]
+        if layout.IMAGE_KEY not in inputs:
+            missing.append(layout.IMAGE_KEY)
+        if missing:
+            raise ValueError(
+                f"{self.type} needs an EgoX dataset; the input features lack {missing} (have {sorted(inputs)}). "
+                "Convert the data with egox-convert or write it with lerobot_egox.dataset_writer.EgoXDatasetWriter."
+            )
+        if inputs[layout.IMAGE_KEY].type is not FeatureType.VISUAL:
+            raise ValueError(f"{layout.IMAGE_KEY} must be a visual feature, got {inputs[layout.IMAGE_KEY].type}")
+        for key, size in ((layout.STATE_KEY, layout.STATE.size), (layout.STATE_MASK_KEY, layout.STATE.size)):
+            if tuple(inputs[key].shape) != (size,):
+                raise ValueError(f"{key} has shape {tuple(inputs[key].shape)}, the EgoX layout needs ({size},)")
+        action = (self.output_features or {}).get(layout.ACTION_KEY)
+        if action is None or tuple(action.shape) != (layout.ACTION.size,):
+            raise ValueError(
+                f"{self.type} needs the EgoX output feature {layout.ACTION_KEY!r} of shape ({layout.ACTION.size},); "
+                f"got {action}"
+            )
+
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        """With dreaming, observations are also loaded at every dream offset (padding marks episode ends)."""
+        return [0, *self.dream_offsets] if self.dreaming else None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+
+@PreTrainedConfig.register_subclass("mxt")
+@dataclass
+class MXTConfig(MXTPlusConfig):
+    """MXT: the same model as MXT+ without embodiment dreaming (no dream experts, no EMA teachers, no future
+    observations loaded)."""
+
+    dreaming: bool = False
+
+    def __post_init__(self) -> None:
+        if self.dreaming:
+            raise ValueError("mxt is MXT+ without dreaming; use --policy.type=mxt_plus to train with dreaming")
+        super().__post_init__()
