@@ -127,6 +127,11 @@ class EgoXDatasetWriter:
             raise FileExistsError(f"{self.root} already exists; choose another root or pass overwrite=True")
         self.repo_id = repo_id or f"local/{self.root.name}"
         self.image_size = (int(image_size[0]), int(image_size[1]))
+        if use_videos and min(self.image_size) < layout.MIN_VIDEO_SIZE:
+            raise ValueError(
+                f"image size {self.image_size} is below {layout.MIN_VIDEO_SIZE} pixels, which the video encoder "
+                "cannot encode; use a larger size or use_videos=False"
+            )
         self.source, self.settings, self.overwrite = source, dict(settings or {}), overwrite
         self.root.parent.mkdir(parents=True, exist_ok=True)
         self._staging = self.root.parent / f".{self.root.name}.partial-{uuid.uuid4().hex[:8]}"

@@ -19,6 +19,7 @@ SCHEMA_VERSION = 1
 ROBOT_TYPE = "egox"
 FPS = 15
 DEFAULT_IMAGE_SIZE = (96, 96)  # (height, width)
+MIN_VIDEO_SIZE = 32  # smaller frames crash the default AV1 encoder (SVT-AV1)
 FRAME_CONVENTION = (
     "F_u: gravity-aligned frame attached to the main camera's carrying body; x forward, y left, z up. "
     "EE poses are in the current F_u; the body pose is the camera-carrying body relative to F_u at episode start. "

@@ -1,0 +1,23 @@
+"""``egox-merge --roots A B ... --out DIR``: merge EgoX datasets (LeRobot's aggregation plus meta/egox.json)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from lerobot_egox.merging import merge_datasets
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="egox-merge", description=__doc__)
+    parser.add_argument("--roots", nargs="+", required=True, help="EgoX dataset roots to merge")
+    parser.add_argument("--out", required=True, help="root of the merged dataset (must not exist)")
+    parser.add_argument("--repo_id", default=None, help="repo id of the merged dataset (default local/<out name>)")
+    args = parser.parse_args(argv)
+    out = merge_datasets(args.roots, args.out, args.repo_id)
+    print(f"merged {len(args.roots)} datasets into {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,103 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from lerobot_egox import geometry
+
+finite = st.floats(-10, 10, allow_nan=False, width=64)
+quats = arrays(np.float64, 4, elements=st.floats(-1, 1, width=64)).filter(lambda q: np.linalg.norm(q) > 0.1)
+vec3 = arrays(np.float64, 3, elements=finite)
+
+
+def random_transforms(rng: np.random.Generator, n: int) -> np.ndarray:
+    return geometry.se3(geometry.matrix_from_quat(rng.normal(size=(n, 4))), rng.normal(size=(n, 3)))
+
+
+@given(quats)
+def test_quaternion_matrix_round_trip(quat):
+    rotation = geometry.matrix_from_quat(quat)
+    assert geometry.rotation_error(rotation) < 1e-9
+    back = geometry.quat_from_matrix(rotation)
+    expected = quat / np.linalg.norm(quat) * np.sign(quat[0] if abs(quat[0]) > 1e-12 else 1.0)
+    # q and -q are the same rotation; the canonical form has w >= 0.
+    assert np.allclose(geometry.matrix_from_quat(back), rotation, atol=1e-9)
+    if abs(quat[0]) / np.linalg.norm(quat) > 1e-6:
+        assert np.allclose(back, expected, atol=1e-7)
+
+
+@given(quats)
+def test_rot6d_round_trip_and_orthonormality(quat):
+    rotation = geometry.matrix_from_quat(quat)
+    rot6d = geometry.rot6d_from_matrix(rotation)
+    assert rot6d.shape == (6,)
+    assert geometry.rot6d_error(rot6d) < 1e-9
+    assert np.allclose(geometry.matrix_from_rot6d(rot6d), rotation, atol=1e-9)
+
+
+@given(arrays(np.float64, 6, elements=finite).filter(lambda v: np.linalg.norm(np.cross(v[:3], v[3:])) > 1e-2))
+def test_gram_schmidt_gives_rotations(rot6d):
+    rotation = geometry.matrix_from_rot6d(rot6d)
+    assert geometry.rotation_error(rotation) < 1e-9
+    # The first column keeps the direction of the first vector.
+    assert np.allclose(rotation[:, 0], rot6d[:3] / np.linalg.norm(rot6d[:3]))
+
+
+@settings(max_examples=50)
+@given(quats, vec3, quats, vec3)
+def test_se3_inverse_and_composition(q1, t1, q2, t2):
+    a = geometry.se3(geometry.matrix_from_quat(q1), t1)
+    b = geometry.se3(geometry.matrix_from_quat(q2), t2)
+    assert np.allclose(geometry.se3_compose(a, geometry.se3_inverse(a)), np.eye(4), atol=1e-9)
+    assert np.allclose(geometry.se3_inverse(a @ b), geometry.se3_inverse(b) @ geometry.se3_inverse(a), atol=1e-9)
+    assert np.allclose(geometry.relative_transform(a, a @ b), b, atol=1e-9)
+    pose = geometry.pose9_from_transform(a)
+    assert np.allclose(geometry.transform_from_pose9(pose), a, atol=1e-9)
+
+
+def test_batched_shapes_and_points():
+    rng = np.random.default_rng(0)
+    transforms = random_transforms(rng, 5)
+    points = rng.normal(size=(5, 7, 3))
+    moved = geometry.transform_points(transforms, points)
+    back = geometry.transform_points(geometry.se3_inverse(transforms), moved)
+    assert moved.shape == (5, 7, 3)
+    assert np.allclose(back, points)
+    assert geometry.quat_from_matrix(transforms[:, :3, :3]).shape == (5, 4)
+
+
+def test_chunk_relative_cancels_a_common_frame():
+    rng = np.random.default_rng(1)
+    chunk = random_transforms(rng, 6)
+    egomotion = random_transforms(rng, 1)[0]
+    relative = geometry.chunk_relative(chunk)
+    assert np.allclose(relative[0], np.eye(4), atol=1e-9)
+    assert np.allclose(geometry.chunk_relative(egomotion @ chunk), relative, atol=1e-9)
+
+
+def test_gravity_aligned_frame_from_a_pitched_opencv_camera():
+    # A camera 1.5 m up, looking along world +y and pitched 40 degrees down, in OpenCV axes.
+    pitch = np.deg2rad(40)
+    forward = np.array([0.0, np.cos(pitch), -np.sin(pitch)])
+    right = np.array([1.0, 0.0, 0.0])
+    down = np.cross(forward, right)
+    camera = geometry.se3(np.stack([right, down, forward], axis=-1), [0.2, 0.0, 1.5])
+    frame = geometry.gravity_aligned_frame(camera, camera_forward=(0, 0, 1))
+    assert np.allclose(frame[:3, 3], [0.2, 0.0, 1.5])
+    assert np.allclose(frame[:3, 0], [0, 1, 0], atol=1e-12)  # x: forward, horizontal
+    assert np.allclose(frame[:3, 1], [-1, 0, 0], atol=1e-12)  # y: left of the camera
+    assert np.allclose(frame[:3, 2], [0, 0, 1])  # z: up
+    # A point straight ahead of the camera is in front (x > 0) and below (z < 0) in F_u.
+    point = camera[:3, 3] + 1.0 * forward
+    local = geometry.transform_points(geometry.se3_inverse(frame), point[None])[0]
+    assert local[0] > 0 and local[2] < 0 and abs(local[1]) < 1e-12
+    # The OpenCV-to-F_u axis change agrees: the optical axis is F_u's x for a level camera.
+    assert np.allclose(geometry.R_FU_FROM_OPENCV @ [0, 0, 1], [1, 0, 0])
+    assert np.allclose(geometry.R_FU_FROM_OPENGL @ [0, 0, -1], [1, 0, 0])
+
+
+def test_camera_looking_down_has_no_forward_axis():
+    down = geometry.se3(np.diag([1.0, -1.0, -1.0]), np.zeros(3))
+    with pytest.raises(ValueError, match="forward axis"):
+        geometry.gravity_aligned_frame(down, camera_forward=(0, 0, 1))
