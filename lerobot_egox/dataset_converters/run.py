@@ -10,8 +10,8 @@ Every converter turns its input into a sequence of :class:`SourceEpisode` (a sta
   source and settings must match); without it a leftover work directory is discarded and the run restarts;
 - handles bad input: an :class:`~lerobot_egox.errors.EgoXDataError` (file, frame, field) aborts the run, or with
   ``skip_bad=True`` drops that episode and is listed in the summary and in ``meta/egox.json``;
-- publishes atomically: the shards are merged with LeRobot's ``aggregate_datasets`` and renamed onto ``root``
-  only when everything succeeded, so a failed run leaves nothing under ``root``.
+- publishes atomically: the shards are merged (LeRobot's aggregation, :mod:`lerobot_egox.merging`) and renamed
+  onto ``root`` only when everything succeeded, so a failed run leaves nothing under ``root``.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from tqdm import tqdm
 from lerobot_egox import layout
 from lerobot_egox.dataset_writer import EgoXDatasetWriter, publish
 from lerobot_egox.errors import EgoXDataError
+from lerobot_egox.merging import merge_datasets
 
 DEFAULT_SHARD_EPISODES = 50
 MANIFEST = "progress.json"
@@ -120,37 +121,16 @@ def _convert_episode(writer: EgoXDatasetWriter, episode: SourceEpisode) -> int:
     return count
 
 
-def _merged_meta(shards: list[Path], skipped: list[dict]) -> dict:
-    """``meta/egox.json`` of the merged shards: embodiments united, episode counts summed, skipped episodes noted."""
-    metas = [json.loads((shard / layout.EGOX_META_FILE).read_text()) for shard in shards]
-    merged = dict(metas[0])
-    merged["embodiments"], merged["episodes"] = {}, {}
-    for meta in metas:
-        merged["embodiments"].update(meta["embodiments"])
-        for name, counts in meta["episodes"].items():
-            total = merged["episodes"].setdefault(name, {"episodes": 0, "frames": 0})
-            total["episodes"] += counts["episodes"]
-            total["frames"] += counts["frames"]
-    merged["sources"] = [
-        {**source, "settings": {**source["settings"], "skipped_episodes": [s["episode"] for s in skipped]}}
-        for source in metas[0]["sources"]
-    ]
-    return merged
-
-
 def _assemble(work: Path, manifest: dict, repo_id: str) -> Path:
-    """One complete dataset directory inside ``work`` holding every finished shard."""
+    """One complete dataset directory inside ``work`` holding every finished shard, its ``meta/egox.json`` naming
+    the source once, with the skipped episodes."""
     shards = [work / shard["dir"] for shard in manifest["shards"]]
-    if len(shards) == 1:
-        target = shards[0]
-    else:
-        from lerobot.datasets.aggregate import aggregate_datasets
-
-        target = work / "merged"
-        if target.exists():
-            shutil.rmtree(target)
-        aggregate_datasets([f"{repo_id}-shard{i}" for i in range(len(shards))], repo_id, roots=shards, aggr_root=target)
-    _write_json(target / layout.EGOX_META_FILE, _merged_meta(shards, manifest["skipped"]))
+    target = shards[0] if len(shards) == 1 else merge_datasets(shards, work / "merged", repo_id)
+    meta = json.loads((target / layout.EGOX_META_FILE).read_text())
+    source = meta["sources"][0]
+    skipped = [item["episode"] for item in manifest["skipped"]]
+    meta["sources"] = [{**source, "settings": {**source["settings"], "skipped_episodes": skipped}}]
+    _write_json(target / layout.EGOX_META_FILE, meta)
     return target
 
 
