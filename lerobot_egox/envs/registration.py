@@ -7,7 +7,7 @@ import gymnasium as gym
 EMBODIMENT_NAMES: tuple[str, ...] = ("xarm7",)
 TASK_NAMES: tuple[str, ...] = ("sort", "scoop")
 VARIANTS: tuple[str, ...] = ("id", "ood")
-DEFAULT_EPISODE_STEPS = {"sort": 300, "scoop": 450}  # at layout.FPS (15 Hz): 20 s and 30 s
+DEFAULT_EPISODE_STEPS = {"sort": 400, "scoop": 450}  # at layout.FPS (15 Hz): about 27 s and 30 s
 ENTRY_POINT = "lerobot_egox.envs.egox_env:EgoXEnv"
 
 

@@ -1,0 +1,124 @@
+"""The low-level controller: EgoX action targets (poses in F_u, EE link keypoints) -> actuator set-points.
+
+Arms follow their EE pose targets through differential IK with mink on the robot-only kinematic model; hands
+follow keypoint targets by damped least-squares retargeting of the fingers on the same model. Slots the
+embodiment does not have (its structural action mask) are ignored.
+"""
+
+from __future__ import annotations
+
+import mink
+import mujoco
+import numpy as np
+
+from lerobot_egox import geometry, layout
+from lerobot_egox.envs.robot import EndEffector, RobotModel
+from lerobot_egox.envs.scene import kinematic_model
+
+IK_ITERATIONS = 3
+RETARGET_ITERATIONS = 6
+RETARGET_DAMPING = 2e-4
+
+
+class Controller:
+    """Turns EgoX actions into position set-points for every actuator of a robot in ``model``."""
+
+    def __init__(self, robot: RobotModel, model: mujoco.MjModel) -> None:
+        self.robot = robot
+        self.kin = kinematic_model(robot.spec.name)
+        self.kin_data = mujoco.MjData(self.kin)
+        self.configuration = mink.Configuration(self.kin)
+        self.frame_tasks = {
+            ee.side: mink.FrameTask(ee.ee_site, "site", position_cost=1.0, orientation_cost=0.3, lm_damping=1e-2)
+            for ee in robot.end_effectors
+        }
+        self.posture = mink.PostureTask(self.kin, cost=1e-2)
+        self.limits = [mink.ConfigurationLimit(self.kin)]
+        joints = robot.actuated_joints
+        self._kin_qadr = np.array([self.kin.jnt_qposadr[self.kin.joint(j).id] for j in joints])
+        self._qadr = np.array([model.jnt_qposadr[model.joint(j).id] for j in joints])
+        self._actuator = np.array([model.actuator(j).id for j in joints])
+        self._index = {j: i for i, j in enumerate(joints)}
+        self.targets = np.zeros(len(joints))
+
+    def joint_index(self, joints: tuple[str, ...]) -> np.ndarray:
+        return np.array([self._index[j] for j in joints], dtype=int)
+
+    def reset(self, data: mujoco.MjData) -> None:
+        """Start from the measured joint positions of the simulated robot."""
+        q = self.kin.qpos0.copy()
+        q[self._kin_qadr] = data.qpos[self._qadr]
+        self.configuration.update(q)
+        self.posture.set_target(q)
+        self.targets = data.qpos[self._qadr].copy()
+
+    def apply(self, targets: np.ndarray, data: mujoco.MjData) -> None:
+        """Write joint set-points to the actuators."""
+        data.ctrl[self._actuator] = targets
+
+    def command(self, action: np.ndarray, world_from_fu: np.ndarray) -> np.ndarray:
+        """Joint set-points (in :attr:`RobotModel.actuated_joints` order) for an EgoX ``action`` vector."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (layout.ACTION.size,):
+            raise ValueError(f"action must have shape ({layout.ACTION.size},), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError("action contains NaN or inf")
+        slots = layout.ACTION.split(action)
+        sizes = self.robot.spec.slot_sizes(layout.ACTION_KEY)
+        tasks = [self.posture]
+        for ee in self.robot.end_effectors:
+            name = f"{ee.side}_ee_pose"
+            if name in sizes:
+                target = world_from_fu @ geometry.transform_from_pose9(slots[name])
+                self.frame_tasks[ee.side].set_target(mink.SE3.from_matrix(target))
+                tasks.append(self.frame_tasks[ee.side])
+        dt = 1.0 / layout.FPS
+        for _ in range(IK_ITERATIONS):
+            velocity = mink.solve_ik(self.configuration, tasks, dt, solver="daqp", damping=1e-3, limits=self.limits)
+            self.configuration.integrate_inplace(velocity, dt)
+        targets = self.configuration.q[self._kin_qadr].copy()
+        for ee in self.robot.end_effectors:
+            name = f"{ee.side}_ee_keypoints"
+            if ee.ee_joints and name in sizes:
+                keypoints = slots[name][: sizes[name]].reshape(-1, 3)
+                idx = self.joint_index(ee.ee_joints)
+                targets[idx] = self.retarget(ee, keypoints, self.targets[idx])
+        self.targets = targets
+        return targets
+
+    def keypoints(self, ee: EndEffector, ee_q: np.ndarray) -> np.ndarray:
+        """EE link keypoints (K, 3) in the EE frame for EE joint angles ``ee_q`` (forward kinematics)."""
+        self._set_ee(ee, ee_q)
+        return self._keypoints_in_ee(ee)
+
+    def retarget(self, ee: EndEffector, keypoints: np.ndarray, q_prev: np.ndarray) -> np.ndarray:
+        """EE joint angles whose keypoints best match ``keypoints`` (K, 3), warm-started at ``q_prev``."""
+        idx = np.array([self.kin.jnt_dofadr[self.kin.joint(j).id] for j in ee.ee_joints])
+        lo = np.array([self.kin.jnt_range[self.kin.joint(j).id][0] for j in ee.ee_joints])
+        hi = np.array([self.kin.jnt_range[self.kin.joint(j).id][1] for j in ee.ee_joints])
+        q = np.clip(q_prev.astype(np.float64), lo, hi)
+        jac = np.zeros((3, self.kin.nv))
+        for _ in range(RETARGET_ITERATIONS):
+            self._set_ee(ee, q)
+            rot = self.kin_data.site(ee.ee_site).xmat.reshape(3, 3)
+            err = (keypoints - self._keypoints_in_ee(ee)).reshape(-1)
+            rows = []
+            for site in ee.keypoint_sites:
+                mujoco.mj_jacSite(self.kin, self.kin_data, jac, None, self.kin.site(site).id)
+                rows.append(rot.T @ jac[:, idx])
+            j = np.vstack(rows)
+            step = np.linalg.solve(j.T @ j + RETARGET_DAMPING * np.eye(len(idx)), j.T @ err)
+            q = np.clip(q + step, lo, hi)
+        return q
+
+    def _set_ee(self, ee: EndEffector, ee_q: np.ndarray) -> None:
+        qpos = self.configuration.q.copy()
+        qpos[[self.kin.jnt_qposadr[self.kin.joint(j).id] for j in ee.ee_joints]] = ee_q
+        self.kin_data.qpos[:] = qpos
+        mujoco.mj_kinematics(self.kin, self.kin_data)
+        mujoco.mj_comPos(self.kin, self.kin_data)
+
+    def _keypoints_in_ee(self, ee: EndEffector) -> np.ndarray:
+        site = self.kin_data.site(ee.ee_site)
+        rot, origin = site.xmat.reshape(3, 3), site.xpos
+        return np.stack([rot.T @ (self.kin_data.site(s).xpos - origin) for s in ee.keypoint_sites])

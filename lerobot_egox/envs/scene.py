@@ -1,0 +1,67 @@
+"""Assemble a robot and a task into one MuJoCo model (table, floor, lights), compiled once per process and key."""
+
+from __future__ import annotations
+
+from functools import cache
+
+import mujoco
+
+from lerobot_egox import layout
+from lerobot_egox.envs.robot import TABLE_HEIGHT, RobotModel
+
+SUBSTEPS = 30  # physics steps per control step
+TIMESTEP = 1.0 / (layout.FPS * SUBSTEPS)
+TABLE_CENTER = (0.45, 0.0)
+TABLE_HALF = (0.45, 0.6)
+
+
+def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
+    """MJCF of the world: floor, table, lights, the robot and the task's bodies."""
+    tx, ty = TABLE_CENTER
+    hx, hy = TABLE_HALF
+    light = lighting or '<light pos="0.3 0.3 2.5" dir="0 -0.2 -1" diffuse="0.8 0.8 0.8"/>'
+    return f"""<mujoco model="egox_{robot.spec.name}">
+<compiler angle="radian" autolimits="true"/>
+<option timestep="{TIMESTEP:.8f}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+<visual><global offwidth="640" offheight="480"/><quality shadowsize="1024"/></visual>
+<asset>
+<texture name="floor" type="2d" builtin="checker" rgb1="0.35 0.35 0.38" rgb2="0.3 0.3 0.33" width="64" height="64"/>
+<material name="floor" texture="floor" texrepeat="8 8"/>
+<texture name="wood" type="2d" builtin="flat" rgb1="0.62 0.5 0.38" width="16" height="16"/>
+<material name="table" texture="wood"/>
+</asset>
+<worldbody>
+{light}
+<light pos="-1 0 2" dir="1 0 -1" diffuse="0.35 0.35 0.35" castshadow="false"/>
+<geom name="floor" type="plane" size="4 4 0.1" material="floor"/>
+<geom name="table" type="box" pos="{tx} {ty} {TABLE_HEIGHT / 2}" size="{hx} {hy} {TABLE_HEIGHT / 2}" material="table"
+ friction="0.8 0.01 0.001"/>
+{robot.worldbody}
+{task_xml}
+</worldbody>
+<actuator>{robot.actuators}</actuator>
+{robot.extra}
+</mujoco>"""
+
+
+@cache
+def compiled_model(embodiment: str, task: str, variant: str) -> mujoco.MjModel:
+    """The compiled world for (embodiment, task, variant), built once per process; copy it before mutating."""
+    from lerobot_egox.envs.robots import build_robot
+    from lerobot_egox.envs.tasks import make_task
+
+    robot = build_robot(embodiment)
+    task_obj = make_task(task, variant)
+    xml = model_xml(robot, task_obj.xml(), task_obj.lighting())
+    try:
+        return mujoco.MjModel.from_xml_string(xml)
+    except ValueError as err:
+        raise ValueError(f"MJCF of ({embodiment}, {task}, {variant}) does not compile: {err}") from err
+
+
+@cache
+def kinematic_model(embodiment: str) -> mujoco.MjModel:
+    """The robot alone (no task objects): used by the IK and retargeting of the controller."""
+    from lerobot_egox.envs.robots import build_robot
+
+    return mujoco.MjModel.from_xml_string(model_xml(build_robot(embodiment)))

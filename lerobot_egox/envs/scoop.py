@@ -1,0 +1,1 @@
+"""Scoop (placeholder module replaced below)."""
