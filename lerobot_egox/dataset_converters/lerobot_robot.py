@@ -41,9 +41,9 @@ import numpy as np
 
 from lerobot_egox import geometry, layout
 from lerobot_egox.dataset_converters.kinematics import ForwardKinematics
+from lerobot_egox.dataset_converters.lerobot_source import LeRobotSource
 from lerobot_egox.dataset_converters.resampling import resample_indices
 from lerobot_egox.dataset_converters.run import SourceEpisode
-from lerobot_egox.dataset_converters.video import iter_frames
 from lerobot_egox.embodiments import EmbodimentSpec, get_embodiment
 from lerobot_egox.errors import EgoXDataError
 
@@ -303,51 +303,6 @@ def _slots(spec: EmbodimentSpec, fu_from_world: np.ndarray, ee: dict) -> dict:
                 else geometry.transform_points(geometry.se3_inverse(world_from_ee), keypoints)
             )
     return out
-
-
-class LeRobotSource:
-    """A local v3.0 LeRobotDataset opened for conversion: metadata, per-episode columns and camera frames."""
-
-    def __init__(self, root: str | Path, repo_id: str | None = None) -> None:
-        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-
-        self.root = Path(root)
-        self.meta = LeRobotDatasetMetadata(repo_id or f"local/{self.root.name}", root=self.root)
-        if self.meta.episodes is None:
-            from lerobot.datasets.io_utils import load_episodes
-
-            self.meta.episodes = load_episodes(self.root)
-        self.tasks = {int(row.task_index): str(task) for task, row in self.meta.tasks.iterrows()}
-        self._table: tuple[Path, object] | None = None
-
-    def columns(self, episode: int, keys: list[str]) -> dict[str, np.ndarray]:
-        """The episode's rows of ``keys`` (plus ``task_index``), read from its parquet file (one file cached)."""
-        import pyarrow.compute as pc
-        import pyarrow.parquet as pq
-
-        path = self.root / self.meta.get_data_file_path(episode)
-        if self._table is None or self._table[0] != path:
-            self._table = (path, pq.read_table(path, memory_map=True))
-        table = self._table[1]
-        rows = table.filter(pc.equal(table["episode_index"], episode)).sort_by("frame_index")
-        return {key: rows[key].to_numpy(zero_copy_only=False) for key in [*keys, "task_index"]}
-
-    def frames(self, episode: int, key: str, indices: np.ndarray, size: tuple[int, int], rows: dict) -> Iterator:
-        """Camera ``key`` images of an episode at frame ``indices``, resized."""
-        if self.meta.features[key]["dtype"] == "video":
-            ep = self.meta.episodes[episode]
-            path = self.root / self.meta.get_video_file_path(episode, key)
-            yield from iter_frames(path, indices, size, start_time=float(ep[f"videos/{key}/from_timestamp"]))
-            return
-        import io
-
-        from PIL import Image
-
-        for i in indices:
-            item = rows[key][i]
-            data = item["bytes"] if item.get("bytes") else (self.root / item["path"]).read_bytes()
-            image = Image.open(io.BytesIO(data)).convert("RGB").resize((size[1], size[0]), Image.Resampling.BOX)
-            yield np.asarray(image, dtype=np.uint8)
 
 
 def robot_frames(

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import (
+from human_recordings import (
     INDEX_TIP_LOW_CONFIDENCE,
     LEFT_OUT_OF_VIEW,
     PITCH,

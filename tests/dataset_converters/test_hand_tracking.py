@@ -7,7 +7,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import INTRINSICS, LEFT_OUT_OF_VIEW, NUM_FRAMES, TIPS_WRIST, scene, wrist_position_fu, write_mp4
+from human_recordings import INTRINSICS, LEFT_OUT_OF_VIEW, NUM_FRAMES, TIPS_WRIST, scene, wrist_position_fu, write_mp4
 
 from lerobot_egox.dataset_converters.hand_tracking import (
     FINGERTIP_INDICES,
