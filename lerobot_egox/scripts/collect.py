@@ -1,0 +1,137 @@
+"""``egox-collect``: record scripted-expert episodes in the MuJoCo world as an EgoX dataset.
+
+Example: ``egox-collect --embodiment=xarm7 --task=sort --variant=id --episodes=10 --root=data/xarm7_sort``.
+Only successful episodes are kept unless ``--keep-failed``; the dataset is written through
+:class:`lerobot_egox.dataset_writer.EgoXDatasetWriter` (atomic: a failed run leaves nothing under ``--root``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from lerobot_egox import layout
+
+
+def slot_values(vector: layout.Vector, values: np.ndarray, sizes: dict[str, int]) -> dict[str, np.ndarray]:
+    """The slots an embodiment fills (leading ``sizes[slot]`` dims) of a flat EgoX vector."""
+    split = vector.split(values)
+    return {slot: split[slot][:size] for slot, size in sizes.items()}
+
+
+def collect(
+    root: str | Path,
+    embodiment: str,
+    task: str,
+    variant: str = "id",
+    episodes: int = 10,
+    seed: int = 0,
+    image_size: tuple[int, int] = layout.DEFAULT_IMAGE_SIZE,
+    keep_failed: bool = False,
+    max_attempts: int | None = None,
+    max_steps: int | None = None,
+    repo_id: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Record ``episodes`` expert episodes (seeds ``seed``, ``seed + 1``, ...) into an EgoX dataset at ``root``.
+
+    Returns counts: ``kept``, ``attempts``, ``successes`` and ``frames``. Raises if fewer than ``episodes``
+    episodes could be kept within ``max_attempts`` (default ``3 * episodes``).
+    """
+    from lerobot_egox.dataset_writer import EgoXDatasetWriter
+    from lerobot_egox.envs.egox_env import EgoXEnv
+    from lerobot_egox.envs.experts import make_expert
+    from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS
+
+    env = EgoXEnv(embodiment, task, variant, image_size=image_size)
+    spec = env.robot.spec
+    state_sizes = spec.slot_sizes(layout.STATE_KEY)
+    action_sizes = spec.slot_sizes(layout.ACTION_KEY)
+    steps = max_steps or DEFAULT_EPISODE_STEPS[task]
+    max_attempts = max_attempts or 3 * episodes
+    counts = {"kept": 0, "attempts": 0, "successes": 0, "frames": 0}
+    settings = {"embodiment": embodiment, "task": task, "variant": variant, "seed": seed, "keep_failed": keep_failed}
+    writer = EgoXDatasetWriter(root, repo_id=repo_id, image_size=image_size, source="egox-collect", settings=settings)
+    bar = tqdm(total=episodes, desc=f"{embodiment}/{task}/{variant}", unit="episode", disable=not progress)
+    with writer:
+        while counts["kept"] < episodes:
+            if counts["attempts"] >= max_attempts:
+                raise RuntimeError(
+                    f"only {counts['kept']} of {episodes} episodes kept after {max_attempts} attempts "
+                    f"({embodiment}/{task}/{variant}); pass --keep-failed or more --max-attempts"
+                )
+            episode_seed = seed + counts["attempts"]
+            counts["attempts"] += 1
+            obs, info = env.reset(seed=episode_seed)
+            expert = make_expert(env, np.random.default_rng(episode_seed))
+            instruction = env.task_description
+            frames = 0
+            for _ in range(steps):
+                action = expert.act()
+                writer.add_frame(
+                    embodiment=embodiment,
+                    image=obs["pixels"]["main"],
+                    task=instruction,
+                    state=slot_values(layout.STATE, obs["agent_pos"], state_sizes),
+                    action=slot_values(layout.ACTION, action, action_sizes),
+                )
+                frames += 1
+                obs, _, terminated, _, info = env.step(action)
+                if terminated:
+                    break
+            counts["successes"] += bool(info["is_success"])
+            if info["is_success"] or keep_failed:
+                counts["frames"] += frames
+                writer.save_episode()
+                counts["kept"] += 1
+                bar.update(1)
+            else:
+                writer.discard_episode()
+            bar.set_postfix(success=f"{counts['successes']}/{counts['attempts']}")
+    bar.close()
+    env.close()
+    return counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lerobot_egox.envs.registration import EMBODIMENT_NAMES, TASK_NAMES, VARIANTS
+
+    parser = argparse.ArgumentParser(prog="egox-collect", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--embodiment", required=True, choices=EMBODIMENT_NAMES)
+    parser.add_argument("--task", required=True, choices=TASK_NAMES)
+    parser.add_argument("--variant", default="id", choices=VARIANTS)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--root", required=True, help="dataset directory to create (must not exist)")
+    parser.add_argument("--repo-id", default=None)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode; later ones count up")
+    parser.add_argument("--image-size", type=int, nargs=2, default=list(layout.DEFAULT_IMAGE_SIZE), metavar=("H", "W"))
+    parser.add_argument("--keep-failed", action="store_true", help="also keep episodes the expert did not solve")
+    parser.add_argument("--max-attempts", type=int, default=None, help="default: 3 x --episodes")
+    parser.add_argument("--max-steps", type=int, default=None, help="default: the task's episode length")
+    args = parser.parse_args(argv)
+    counts = collect(
+        args.root,
+        args.embodiment,
+        args.task,
+        args.variant,
+        episodes=args.episodes,
+        seed=args.seed,
+        image_size=tuple(args.image_size),
+        keep_failed=args.keep_failed,
+        max_attempts=args.max_attempts,
+        max_steps=args.max_steps,
+        repo_id=args.repo_id,
+    )
+    print(
+        f"{args.root}: kept {counts['kept']} episodes ({counts['frames']} frames); expert success "
+        f"{counts['successes']}/{counts['attempts']}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

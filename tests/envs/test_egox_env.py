@@ -1,0 +1,99 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from lerobot_egox import geometry, layout
+from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs.egox_env import EgoXEnv
+from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, gym_id
+
+
+def hold_action(obs: dict) -> np.ndarray:
+    """Target = the current EE pose and keypoints: the robot holds still."""
+    action = np.zeros(layout.ACTION.size, dtype=np.float32)
+    for slot in ("left_ee_pose", "right_ee_pose", "left_ee_keypoints", "right_ee_keypoints", "body_pose"):
+        action[layout.ACTION.offsets[slot]] = obs["agent_pos"][layout.STATE.offsets[slot]]
+    return action * obs["action_mask"]
+
+
+@pytest.mark.parametrize("embodiment", EMBODIMENT_NAMES)
+def test_observation_follows_the_egox_layout(embodiment):
+    env = gym.make(gym_id(embodiment, "sort", "id"), image_size=(48, 64))
+    obs, info = env.reset(seed=3)
+    spec = get_embodiment(embodiment)
+    assert obs["pixels"]["main"].shape == (48, 64, 3) and obs["pixels"]["main"].dtype == np.uint8
+    assert obs["pixels"]["main"].std() > 5  # a real rendered scene, not a blank frame
+    assert obs["agent_pos"].shape == (layout.STATE.size,) and obs["agent_pos"].dtype == np.float32
+    np.testing.assert_array_equal(obs["state_mask"], spec.state_mask)
+    np.testing.assert_array_equal(obs["action_mask"], spec.action_mask)
+    assert obs["embodiment_id"].tolist() == [spec.id]
+    assert np.all(obs["agent_pos"][spec.state_mask == 0] == 0)
+    raw = env.unwrapped
+    slots = layout.STATE.split(obs["agent_pos"])
+    np.testing.assert_allclose(slots["body_pose"], geometry.pose9_from_transform(np.eye(4)), atol=1e-6)
+    for ee in raw.robot.end_effectors:
+        pose = geometry.transform_from_pose9(slots[f"{ee.side}_ee_pose"].astype(np.float64))
+        world = raw.world_from_fu() @ pose
+        np.testing.assert_allclose(world[:3, 3], raw.data.site(ee.ee_site).xpos, atol=1e-5)
+    assert {"is_success", "score"} <= set(info) and info["score"] == 0.0
+    assert env.metadata["render_fps"] == layout.FPS
+    assert isinstance(raw.task_description, str) and raw.task_description
+
+
+def test_fu_is_gravity_aligned_and_attached_to_the_main_camera():
+    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+    env.reset(seed=0)
+    fu = env.world_from_fu()
+    np.testing.assert_allclose(fu[:3, 2], [0, 0, 1], atol=1e-9)
+    np.testing.assert_allclose(fu[:3, 3], env.world_from_camera()[:3, 3])
+    forward = env.world_from_camera()[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    assert forward @ fu[:3, 0] > 0.5  # x points where the camera looks
+
+
+@pytest.mark.parametrize("task", ["sort", "scoop"])
+def test_holding_pose_scores_zero(task):
+    """A policy that commands the current pose never moves an object: the score stays 0, no success."""
+    env = EgoXEnv("xarm7", task, "id", obs_type="agent_pos")
+    obs, _ = env.reset(seed=0)
+    total = 0.0
+    for _ in range(DEFAULT_EPISODE_STEPS[task]):
+        obs, reward, terminated, _, info = env.step(hold_action(obs))
+        total += reward
+        assert not terminated
+    assert info["score"] == pytest.approx(0.0) and not info["is_success"]
+    assert total == pytest.approx(0.0)
+
+
+def test_random_actions_do_not_solve_the_task():
+    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+    obs, _ = env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    start = hold_action(obs)
+    for _ in range(150):
+        action = start.copy()
+        action[layout.ACTION.offsets["right_ee_pose"]][:3] += rng.uniform(-0.15, 0.15, 3)
+        obs, _, terminated, _, info = env.step(action * obs["action_mask"])
+        assert not terminated
+    assert info["score"] < 0.5 and not info["is_success"]
+
+
+def test_bad_actions_raise_clearly():
+    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3))
+    bad = hold_action(obs)
+    bad[0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(bad)
+
+
+def test_reset_is_deterministic_per_seed():
+    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+    a, _ = env.reset(seed=5)
+    qa = env.data.qpos.copy()
+    b, _ = env.reset(seed=5)
+    np.testing.assert_array_equal(qa, env.data.qpos)
+    np.testing.assert_array_equal(a["agent_pos"], b["agent_pos"])
+    env.reset(seed=6)
+    assert not np.array_equal(qa, env.data.qpos)

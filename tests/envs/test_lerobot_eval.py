@@ -1,0 +1,60 @@
+"""The env runs under the stock ``lerobot-eval`` with async workers, driving a stock ACT trained on collected data."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_egox.scripts.collect import collect
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.mark.xdist_group("lerobot_cli")
+def test_stock_lerobot_eval_with_two_async_envs(tmp_path):
+    data = tmp_path / "ds"
+    collect(data, "xarm7", "sort", episodes=2, max_steps=10, keep_failed=True, progress=False)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+    train = [
+        str(BIN / "lerobot-train"),
+        "--dataset.repo_id=local/ds",
+        f"--dataset.root={data}",
+        "--policy.type=act",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.push_to_hub=false",
+        "--policy.device=cpu",
+        "--steps=1",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--save_freq=1",
+        "--wandb.enable=false",
+        f"--output_dir={tmp_path / 'act'}",
+    ]
+    result = subprocess.run(train, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
+    assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
+    out = tmp_path / "eval"
+    evaluate = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={tmp_path / 'act' / 'checkpoints' / 'last' / 'pretrained_model'}",
+        "--policy.device=cpu",
+        "--env.type=egox",
+        "--env.embodiment=xarm7",
+        "--env.task=sort",
+        "--env.variant=ood",
+        "--env.episode_length=5",
+        "--eval.n_episodes=2",
+        "--eval.batch_size=2",
+        "--eval.use_async_envs=true",
+        f"--output_dir={out}",
+    ]
+    result = subprocess.run(evaluate, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
+    log = result.stdout + result.stderr
+    assert result.returncode == 0, log[-3000:]
+    assert "async=True" in log
+    info = json.loads((out / "eval_info.json").read_text())
+    metrics = info["per_task"][0]["metrics"]
+    assert len(metrics["successes"]) == 2 and not any(metrics["successes"])
+    assert len(list((out / "videos").rglob("*.mp4"))) == 2
