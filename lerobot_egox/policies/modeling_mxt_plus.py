@@ -113,17 +113,18 @@ class ImageEncoder(nn.Module):
 
 class StateEncoder(nn.Module):
     """A per-dimension MLP for one state slot: each dimension's value -> a feature vector plus a learned dimension
-    embedding, (B, size) -> (B, size, dim)."""
+    embedding, (B, size) -> (B, size, dim). The first layer is per dimension with unit-scale random weights and
+    biases, so the features keep the value's magnitude (a LayerNorm here would keep only its sign)."""
 
     def __init__(self, size: int, dim: int) -> None:
         super().__init__()
-        self.scale = nn.Parameter(torch.randn(size, dim) / math.sqrt(dim))
-        self.bias = nn.Parameter(torch.zeros(size, dim))
-        self.mlp = nn.Sequential(nn.SiLU(), nn.Linear(dim, dim), nn.LayerNorm(dim))
+        self.scale = nn.Parameter(torch.randn(size, dim))
+        self.bias = nn.Parameter(torch.randn(size, dim))
+        self.out = nn.Linear(dim, dim)
         self.dim_embedding = nn.Parameter(torch.randn(size, dim) * 0.02)
 
     def forward(self, values: Tensor) -> Tensor:
-        return self.mlp(values.unsqueeze(-1) * self.scale + self.bias) + self.dim_embedding
+        return self.out(F.silu(values.unsqueeze(-1) * self.scale + self.bias)) + self.dim_embedding
 
 
 class TokenAggregator(nn.Module):

@@ -1,0 +1,16 @@
+"""Fixtures of the policy tests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def z1_xarm7_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finetuning target: a new embodiment (z1) and a known one (xarm7) with other statistics."""
+    from lerobot_egox.synthetic import write_synthetic_dataset
+
+    root = tmp_path_factory.mktemp("datasets") / "z1_xarm7"
+    return write_synthetic_dataset(root, embodiments=("z1", "xarm7"), episodes=2, frames=30, seed=7)
