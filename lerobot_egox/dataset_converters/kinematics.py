@@ -1,7 +1,9 @@
 """Forward kinematics of a user-supplied robot model (MJCF or URDF) with MuJoCo.
 
-Frames are named ``site:<name>``, ``body:<name>`` or ``camera:<name>`` (a bare name is looked up as a site, then a
-body, then a camera). Poses are world-from-frame ``(4, 4)`` transforms after setting joint positions.
+A model is a file path, or ``egox:<embodiment>`` for the project's own simulated embodiment (the robot alone, as
+built in :mod:`lerobot_egox.envs`). Frames are named ``site:<name>``, ``body:<name>`` or ``camera:<name>`` (a bare
+name is looked up as a site, then a body, then a camera). Poses are world-from-frame ``(4, 4)`` transforms after
+setting joint positions.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from lerobot_egox import geometry
 
+EGOX_MODEL_PREFIX = "egox:"
 _KINDS = {"site": mujoco.mjtObj.mjOBJ_SITE, "body": mujoco.mjtObj.mjOBJ_BODY, "camera": mujoco.mjtObj.mjOBJ_CAMERA}
 _SCALAR_JOINTS = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
 
@@ -21,12 +24,17 @@ _SCALAR_JOINTS = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SL
 class ForwardKinematics:
     """MuJoCo kinematics of one model: set named joints, read world poses of sites, bodies and cameras."""
 
-    def __init__(self, model_path: str | Path) -> None:
-        self.path = Path(model_path)
+    def __init__(self, model: str | Path) -> None:
+        self.path = model
         try:
-            self.model = mujoco.MjModel.from_xml_path(str(self.path))
-        except ValueError as err:
-            raise ValueError(f"{self.path}: cannot load the robot model: {err}") from None
+            if str(model).startswith(EGOX_MODEL_PREFIX):
+                from lerobot_egox.envs.scene import kinematic_model
+
+                self.model = kinematic_model(str(model).removeprefix(EGOX_MODEL_PREFIX))
+            else:
+                self.model = mujoco.MjModel.from_xml_path(str(model))
+        except (ValueError, KeyError) as err:
+            raise ValueError(f"{model}: cannot load the robot model: {err}") from None
         self.data = mujoco.MjData(self.model)
 
     def joint_addresses(self, names: Sequence[str]) -> np.ndarray:

@@ -5,7 +5,7 @@ mapping file says which columns are what and how to get end-effector poses (all 
 
     {
       "camera": "observation.images.front",        # the main camera feature (video or image)
-      "model": "arm.xml",                           # MJCF or URDF, relative to the mapping file
+      "model": "arm.xml",                           # MJCF or URDF relative to the mapping file, or egox:<name>
       "fu_frame": "camera:head",                    # the frame F_u is attached to ("camera:", "site:", "body:")
       "fu_forward": [1, 0, 0],                      # its viewing axis (default [0, 0, -1] for cameras, else x)
       "robot_joints": {"columns": ["j1", "j2"], "model_joints": ["j1", "j2"]},
@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_egox import geometry, layout
-from lerobot_egox.dataset_converters.kinematics import ForwardKinematics
+from lerobot_egox.dataset_converters.kinematics import EGOX_MODEL_PREFIX, ForwardKinematics
 from lerobot_egox.dataset_converters.lerobot_source import LeRobotSource
 from lerobot_egox.dataset_converters.resampling import resample_indices
 from lerobot_egox.dataset_converters.run import SourceEpisode
@@ -114,7 +114,7 @@ class RobotMapping:
     action_key: str
     action_source: str
     task: str | None
-    model: Path | None
+    model: str | Path | None
     fu_frame: str | None
     fu_forward: np.ndarray
     groups: dict[str, JointGroup] = field(default_factory=dict)
@@ -154,7 +154,7 @@ class RobotMapping:
             action_key=action_key,
             action_source=action_source,
             task=raw.get("task"),
-            model=(path.parent / model) if model else None,
+            model=_model_source(model, path.parent),
             fu_frame=fu_frame,
             fu_forward=np.asarray(raw.get("fu_forward", default_forward), dtype=np.float64),
         )
@@ -219,6 +219,13 @@ class RobotMapping:
         if mapping.fu_frame is not None and mapping.model is None:
             raise EgoXDataError("fu_frame needs a 'model'", file=file, field="fu_frame")
         return mapping
+
+
+def _model_source(model: str | None, base: Path) -> str | Path | None:
+    """A mapping's ``model``: a file relative to the mapping's directory, or ``egox:<embodiment>`` as is."""
+    if not model:
+        return None
+    return model if model.startswith(EGOX_MODEL_PREFIX) else base / model
 
 
 def _direct_pose(values: np.ndarray, fmt: str) -> np.ndarray:
