@@ -290,3 +290,15 @@ def test_finetune_from_pretrained_keeps_known_weights_and_takes_new_stats(
     plain = MXTPlusPolicy.from_pretrained(tmp_path / "pretrained")
     for key, value in plain.state_dict().items():
         assert torch.equal(value, reference[key]), key
+
+
+def test_temporal_ensembling_starts_from_the_first_chunk(two_embodiment_dataset):
+    policy = build_policy(two_embodiment_dataset, n_action_steps=1, temporal_ensemble_coeff=0.01).eval()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    chunk = policy.predict_action_chunk(batch)
+    policy.reset()
+    torch.testing.assert_close(policy.select_action(batch), chunk[:, 0], atol=ATOL, rtol=0)
+    # The next step averages the first chunk's step 1 with the new chunk's step 0 (both from the same input).
+    w = torch.exp(-0.01 * torch.arange(2.0))
+    expected = (chunk[:, 1] * w[0] + chunk[:, 0] * w[1]) / w.sum()
+    torch.testing.assert_close(policy.select_action(batch), expected, atol=ATOL, rtol=0)

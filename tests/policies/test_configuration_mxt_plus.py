@@ -1,0 +1,63 @@
+"""The mxt_plus / mxt configs: registration and LeRobot's naming-convention lookup, presets, delta indices, errors."""
+
+from __future__ import annotations
+
+import pytest
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class, make_policy_config
+
+from lerobot_egox.policies.configuration_mxt_plus import PRESETS, MXTConfig, MXTPlusConfig
+
+
+def test_both_types_resolve_to_their_config_and_policy_classes():
+    from lerobot_egox.policies.modeling_mxt_plus import MXTPlusPolicy, MXTPolicy
+
+    assert PreTrainedConfig.get_choice_class("mxt_plus") is MXTPlusConfig
+    assert PreTrainedConfig.get_choice_class("mxt") is MXTConfig
+    assert get_policy_class("mxt_plus") is MXTPlusPolicy
+    assert get_policy_class("mxt") is MXTPolicy
+    assert MXTPolicy.config_class is MXTConfig and MXTPolicy.name == "mxt"
+
+
+def test_presets_fill_unset_sizes_and_explicit_values_win():
+    small = make_policy_config("mxt_plus", device="cpu")
+    assert all(getattr(small, k) == v for k, v in PRESETS["small"].items())
+    paper = make_policy_config("mxt_plus", device="cpu", preset="paper", dim_model=256)
+    assert paper.image_backbone == "resnet18" and paper.n_encoder_layers == 4 and paper.n_decoder_layers == 4
+    assert paper.dim_model == 256 and paper.n_heads == PRESETS["paper"]["n_heads"]
+
+
+def test_dreaming_loads_future_observations_and_mxt_does_not():
+    plus = make_policy_config("mxt_plus", device="cpu", dream_offsets=[3, 6, 9], chunk_size=20, n_action_steps=5)
+    assert plus.observation_delta_indices == [0, 3, 6, 9]
+    assert plus.action_delta_indices == list(range(20))
+    mxt = make_policy_config("mxt", device="cpu")
+    assert not mxt.dreaming and mxt.observation_delta_indices is None
+
+
+@pytest.mark.parametrize(
+    ("policy_type", "overrides", "message"),
+    [
+        ("mxt", {"dreaming": True}, "use --policy.type=mxt_plus"),
+        ("mxt_plus", {"dream_offsets": [10, 5]}, "increasing positive"),
+        ("mxt_plus", {"dream_offsets": [0, 5]}, "increasing positive"),
+        ("mxt_plus", {"dream_sources": ["wrist_camera"]}, "dream_sources"),
+        ("mxt_plus", {"dream_target": "pixels"}, "dream_target"),
+        ("mxt_plus", {"ema_decay": 1.0}, "ema_decay"),
+        ("mxt_plus", {"preset": "huge"}, "unknown preset"),
+        ("mxt_plus", {"image_backbone": "vit"}, "image_backbone"),
+        ("mxt_plus", {"missing_modality": "zeros"}, "missing_modality"),
+        ("mxt_plus", {"embodiments": ["spot"]}, "not in the registry"),
+        ("mxt_plus", {"n_action_steps": 40}, "exceeds chunk_size"),
+        ("mxt_plus", {"temporal_ensemble_coeff": 0.01}, "n_action_steps=1"),
+    ],
+)
+def test_bad_settings_fail_with_a_message(policy_type, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        make_policy_config(policy_type, device="cpu", **overrides)
+
+
+def test_optimizer_preset_follows_the_config():
+    config = make_policy_config("mxt_plus", device="cpu", optimizer_lr=1e-4, optimizer_grad_clip_norm=3.0)
+    preset = config.get_optimizer_preset()
+    assert preset.lr == 1e-4 and preset.grad_clip_norm == 3.0
