@@ -302,3 +302,35 @@ def test_temporal_ensembling_starts_from_the_first_chunk(two_embodiment_dataset)
     w = torch.exp(-0.01 * torch.arange(2.0))
     expected = (chunk[:, 1] * w[0] + chunk[:, 0] * w[1]) / w.sum()
     torch.testing.assert_close(policy.select_action(batch), expected, atol=ATOL, rtol=0)
+
+
+@pytest.mark.parametrize("dream_target", ["latent", "state"])
+def test_embodiments_without_joints_train_in_one_batch(human_z1_dataset, dream_target):
+    repo_id = "local/human_z1"
+    policy = build_policy(human_z1_dataset, repo_id=repo_id, dream_target=dream_target).train()
+    human, z1 = policy.embodiment_modules["human"], policy.embodiment_modules["z1"]
+    assert human.dream_sources == ["image"] and z1.dream_sources == ["image", "robot_joints"]
+    assert set(human.action_experts) == {
+        "body_pose",
+        "left_ee_pose",
+        "right_ee_pose",
+        "left_ee_keypoints",
+        "right_ee_keypoints",
+    }
+    assert set(z1.action_experts) == {"right_ee_pose"}
+    # In raw-state mode the human has no joint state to dream about, so it has no dreaming expert.
+    assert (human.dream_expert is None) == (dream_target == "state")
+    batch = next(b for b in training_batches(policy, human_z1_dataset, 12, repo_id) if _ids(b).unique().numel() == 2)
+    loss, info = policy.forward(batch)
+    loss.backward()
+    assert np.isfinite(info["action_loss"]) and info["dream_loss"] > 0
+    assert z1.dream_expert[0].weight.grad is not None
+
+
+def test_paper_preset_builds_and_trains_a_step(two_embodiment_dataset):
+    policy = build_policy(two_embodiment_dataset, preset="paper").train()
+    assert policy.config.image_backbone == "resnet18" and policy.config.dim_model == 192
+    batch = _mixed_batch(policy, two_embodiment_dataset, size=4)
+    loss, info = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and info["dream_loss"] > 0
