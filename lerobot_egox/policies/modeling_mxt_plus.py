@@ -245,16 +245,16 @@ class EmbodimentModules(nn.Module):
         return nn.ModuleDict(modules)
 
 
-def encode_dream_sources(
-    modules: nn.ModuleDict | EmbodimentModules,
+def _encode_dream_sources(
+    encoders: nn.ModuleDict,
     sources: list[str],
     image_feats: Tensor | None,
     state: Tensor,
     mask: Tensor,
     state_slots: dict[str, int],
 ) -> dict[str, tuple[Tensor, Tensor]]:
-    """Features of the dreaming sources: image features (given) and the joint slots' per-dimension features."""
-    encoders = modules.state_encoders if isinstance(modules, EmbodimentModules) else modules
+    """Features of the dreaming sources for the teacher: image features (given) and the joint slots'
+    per-dimension features from ``encoders`` (slot -> encoder)."""
     out: dict[str, tuple[Tensor, Tensor]] = {}
     for source in sources:
         if source == DREAM_IMAGE_SOURCE:
@@ -432,15 +432,14 @@ class MXTPlusPolicy(PreTrainedPolicy):
 
     # ----- model --------------------------------------------------------------------------------------------------
 
-    def _tokenize(
-        self, name: str, images: Tensor, state: Tensor, mask: Tensor
-    ) -> tuple[Tensor, Tensor, dict[str, tuple[Tensor, Tensor]]]:
+    def _tokenize(self, name: str, images: Tensor, state: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Tokens (n, T, d) and their presence (n, T) bool for one embodiment's rows (normalised, masked state)."""
         mods = self.embodiment_modules[name]
         n, k = images.shape[0], self.n_tokens_per_slot
         image_feats = mods.image_encoder(images)
         tokens = [mods.image_aggregator(image_feats)]
         present = [torch.ones(n, tokens[0].shape[1], dtype=torch.bool, device=images.device)]
+        sources = {DREAM_IMAGE_SOURCE: (image_feats, present[0].new_ones(image_feats.shape[:2]))}
         for slot in layout.STATE.slots:
             if slot.name not in mods.state_slots:
                 tokens.append(images.new_zeros(n, k, self.config.dim_model))
@@ -451,9 +450,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
             # A row with no valid dimension attends to its zeros (finite); its tokens are then dropped.
             padding = ~valid & any_valid.unsqueeze(-1)
             feats = mods.state_encoders[slot.name](values)
+            sources[slot.name] = (feats, valid)
             tokens.append(mods.state_aggregators[slot.name](feats, padding))
             present.append(any_valid.unsqueeze(-1).expand(n, k))
-        sources = encode_dream_sources(mods, mods.dream_sources, image_feats, state, mask, mods.state_slots)
         if self.config.embodiment_token:
             if mods.embodiment_tokenizer is None:
                 tokens.append(images.new_zeros(n, 1, self.config.dim_model))
@@ -461,7 +460,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
             else:
                 tokens.append(mods.embodiment_tokenizer(sources).unsqueeze(1))
                 present.append(torch.ones(n, 1, dtype=torch.bool, device=images.device))
-        return torch.cat(tokens, 1), torch.cat(present, 1), sources
+        return torch.cat(tokens, 1), torch.cat(present, 1)
 
     def _trunk(self, tokens: Tensor, present: Tensor) -> Tensor:
         if self.placeholders is not None:
@@ -484,14 +483,12 @@ class MXTPlusPolicy(PreTrainedPolicy):
         state = (state - norm.state_mean) / norm.state_std * mask
         return images, state, mask
 
-    def _encode_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, list, dict]:
-        """Trunk output (B, n_output_tokens, d) for a possibly mixed batch, the groups and per-group features."""
+    def _encode_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, list[tuple[str, Tensor | None]]]:
+        """Trunk output (B, n_output_tokens, d) for a possibly mixed batch, and the embodiment groups."""
         groups = self._groups(batch)
-        per_group, outputs = {}, []
+        outputs = []
         for name, rows in groups:
-            images, state, mask = self._normalised_inputs(name, batch, rows)
-            tokens, present, sources = self._tokenize(name, images, state, mask)
-            per_group[name] = sources
+            tokens, present = self._tokenize(name, *self._normalised_inputs(name, batch, rows))
             outputs.append((rows, tokens, present))
         if len(outputs) == 1:
             tokens, present = outputs[0][1], outputs[0][2]
@@ -502,7 +499,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
             for rows, tok, pres in outputs:
                 tokens = tokens.index_copy(0, rows, tok)
                 present = present.index_copy(0, rows, pres)
-        return self._trunk(tokens, present), groups, per_group
+        return self._trunk(tokens, present), groups
 
     def _predict(self, name: str, hidden: Tensor) -> Tensor:
         """Normalised action chunk (n, chunk, 57) from one embodiment's trunk output; dims it lacks are 0."""
@@ -521,7 +518,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Unnormalised action chunks (B, chunk, 57); runs tokenizers, trunk and action experts only."""
         self.eval()
-        hidden, groups, _ = self._encode_batch(batch)
+        hidden, groups = self._encode_batch(batch)
         out = hidden.new_zeros(hidden.shape[0], self.config.chunk_size, layout.ACTION.size)
         for name, rows in groups:
             norm = self.embodiment_modules[name].normalizer
@@ -584,7 +581,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 images = images.float() / 255.0 if images.dtype == torch.uint8 else images
                 image_feats = teacher["image_encoder"](images)
             flat_state, flat_mask = state.flatten(0, 1), mask.flatten(0, 1)
-            sources = encode_dream_sources(
+            sources = _encode_dream_sources(
                 teacher, mods.dream_sources, image_feats, flat_state, flat_mask, mods.state_slots
             )
             return teacher["embodiment_tokenizer"](sources).view(n, k, -1)
@@ -623,7 +620,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 f"{self.name} with dreaming needs observations at the dream offsets: train through lerobot-train "
                 "(which loads them from observation_delta_indices) or pass (B, 1 + len(dream_offsets), ...) inputs"
             )
-        hidden, groups, _ = self._encode_batch(batch)
+        hidden, groups = self._encode_batch(batch)
         batch_size = hidden.shape[0]
         per_sample = hidden.new_zeros(batch_size)
         action_total = hidden.new_zeros(())
