@@ -5,9 +5,12 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute
 
 from lerobot_egox import geometry
 
@@ -129,3 +132,63 @@ def write_joint_space_dataset(root: Path) -> Path:
         dataset.save_episode()
     dataset.finalize()
     return root
+
+
+def write_v21_copy(v30_root: Path, out: Path) -> Path:
+    """The same recording in LeRobot's older v2.1 layout (per-episode parquet and MP4, jsonl metadata)."""
+    import av
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(sorted((v30_root / "data").rglob("*.parquet")))
+    info = json.loads((v30_root / "meta" / "info.json").read_text())
+    episodes = sorted(set(table["episode_index"].to_pylist()))
+    camera = next(key for key, ft in info["features"].items() if ft["dtype"] == "video")
+    h, w = info["features"][camera]["shape"][:2]
+    tasks = {0: "scoop litter 0", 1: "scoop litter 1"}
+    (out / "meta").mkdir(parents=True)
+    ep_lines, stat_lines = [], []
+    for episode in episodes:
+        rows = table.filter(pa.compute.equal(table["episode_index"], episode))
+        path = out / "data" / "chunk-000" / f"episode_{episode:06d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(rows, path)
+        video = out / "videos" / "chunk-000" / camera / f"episode_{episode:06d}.mp4"
+        video.parent.mkdir(parents=True, exist_ok=True)
+        with av.open(str(video), "w") as container:
+            stream = container.add_stream("libx264", rate=info["fps"])
+            stream.height, stream.width, stream.pix_fmt = h, w, "yuv420p"
+            for i in range(rows.num_rows):
+                image = np.full((h, w, 3), 4 * i + 80 * episode, dtype=np.uint8)
+                for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+                    container.mux(packet)
+            for packet in stream.encode():
+                container.mux(packet)
+        ep_lines.append({"episode_index": episode, "tasks": [tasks[episode]], "length": rows.num_rows})
+        stats = {}
+        for key in ("observation.state", "action"):
+            values = np.stack(rows[key].to_numpy(zero_copy_only=False))
+            stats[key] = {
+                "min": values.min(0).tolist(),
+                "max": values.max(0).tolist(),
+                "mean": values.mean(0).tolist(),
+                "std": values.std(0).tolist(),
+                "count": [len(values)],
+            }
+        stat_lines.append({"episode_index": episode, "stats": stats})
+    info.update(
+        codebase_version="v2.1",
+        total_chunks=1,
+        total_videos=len(episodes),
+        data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+    )
+    for key in ("data_files_size_in_mb", "video_files_size_in_mb"):
+        info.pop(key, None)
+    (out / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+    for name, lines in (
+        ("episodes.jsonl", ep_lines),
+        ("episodes_stats.jsonl", stat_lines),
+        ("tasks.jsonl", [{"task_index": i, "task": t} for i, t in tasks.items()]),
+    ):
+        (out / "meta" / name).write_text("".join(json.dumps(line) + "\n" for line in lines))
+    return out

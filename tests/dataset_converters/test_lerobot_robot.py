@@ -20,6 +20,7 @@ from robot_recordings import (
     hand_fk,
     joint_trajectory,
     write_joint_space_dataset,
+    write_v21_copy,
 )
 
 from lerobot_egox import geometry, layout
@@ -114,3 +115,18 @@ def test_bad_mappings_name_the_field(joint_space_dataset: Path, mapping_file: Pa
     with pytest.raises(EgoXDataError) as err:
         RobotMapping.load(mapping_file, "z1", features)
     assert err.value.field == field and err.value.file == str(mapping_file)
+
+
+def test_v21_source_is_converted_through_lerobot_first(joint_space_dataset: Path, mapping_file: Path, tmp_path: Path):
+    from lerobot_egox.dataset_converters.lerobot_robot import source_episodes
+
+    v21 = write_v21_copy(joint_space_dataset, tmp_path / "v21")
+    before = sorted(p.relative_to(v21) for p in v21.rglob("*"))
+    episodes, settings = source_episodes(v21, "z1", mapping_file, (32, 32), work=tmp_path / "from_v21")
+    convert(episodes, tmp_path / "from_v21", source="t", settings=settings, image_size=(32, 32), progress=False)
+    episodes, settings = source_episodes(joint_space_dataset, "z1", mapping_file, (32, 32))
+    convert(episodes, tmp_path / "from_v30", source="t", settings=settings, image_size=(32, 32), progress=False)
+    old, new = _read(tmp_path / "from_v21"), _read(tmp_path / "from_v30")
+    for key in (layout.STATE_KEY, layout.ACTION_KEY, layout.STATE_MASK_KEY):
+        np.testing.assert_allclose(old[key], new[key], atol=1e-6)
+    assert sorted(p.relative_to(v21) for p in v21.rglob("*")) == before  # the source is left as it was
