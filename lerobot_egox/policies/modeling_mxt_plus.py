@@ -369,7 +369,14 @@ class MXTPlusPolicy(PreTrainedPolicy):
 
     def set_embodiment_stats(self, dataset_stats: dict) -> None:
         """Use a dataset's per-embodiment statistics for every embodiment it has (the rest keep theirs)."""
-        for name in embodiments_in_stats(dataset_stats):
+        names = embodiments_in_stats(dataset_stats)
+        if not names:
+            raise ValueError(
+                f"the dataset statistics have no per-embodiment entries ({layout.STATE_KEY}@<embodiment>), which "
+                f"{self.name} normalises with; write the dataset with EgoXDatasetWriter or egox-convert (LeRobot's "
+                "merge keeps them; recomputing stats with other tools drops them)"
+            )
+        for name in names:
             self.embodiment_modules[name].normalizer.set_stats(dataset_stats, name)
 
     @classmethod

@@ -259,6 +259,13 @@ def test_a_dataset_without_egox_features_fails_clearly(two_embodiment_dataset):
     with pytest.raises(ValueError, match=r"needs an EgoX dataset.*observation.state_mask.*egox-convert"):
         MXTPlusPolicy(config)
 
+    config.input_features = features
+    stats = dataset_meta(two_embodiment_dataset).stats
+    plain_stats = {key: value for key, value in stats.items() if "@" not in key}
+    config.embodiments = ["xarm7"]
+    with pytest.raises(ValueError, match=r"no per-embodiment entries.*egox-convert"):
+        MXTPlusPolicy(config, dataset_stats=plain_stats)
+
 
 def test_finetune_from_pretrained_keeps_known_weights_and_takes_new_stats(
     two_embodiment_dataset, z1_xarm7_dataset, tmp_path
