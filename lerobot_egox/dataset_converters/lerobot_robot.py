@@ -353,6 +353,11 @@ def robot_frames(
         }
 
 
+def v30_copy_path(work: Path) -> Path:
+    """Where a v2.x source is converted to v3.0 for the conversion whose output root is ``work``."""
+    return work.parent / f".{work.name}.source-v30"
+
+
 def _v30_root(src: Path, work: Path) -> Path:
     """``src`` when it is a v3.0 dataset; for v2.x, a converted copy made with LeRobot's own converter."""
     info = json.loads((src / "meta" / "info.json").read_text())
@@ -360,7 +365,7 @@ def _v30_root(src: Path, work: Path) -> Path:
         return src
     from lerobot.scripts.convert_dataset_v21_to_v30 import convert_dataset
 
-    copy = work.parent / f".{work.name}.source-v30"
+    copy = v30_copy_path(work)
     if copy.exists():
         shutil.rmtree(copy)
     shutil.copytree(src, copy)
@@ -379,8 +384,8 @@ def source_episodes(
 ) -> tuple[list[SourceEpisode], dict]:
     """The episodes of a local LeRobotDataset as conversion inputs, and the settings to record.
 
-    A v2.x dataset is first converted by LeRobot's v2.1 -> v3.0 converter into a copy next to ``work`` (the
-    output root); the source itself is never modified.
+    A v2.x dataset is first converted by LeRobot's v2.1 -> v3.0 converter into :func:`v30_copy_path` of ``work``
+    (the output root; remove it when done); the source itself is never modified.
     """
     src = Path(src)
     if not (src / "meta" / "info.json").exists():

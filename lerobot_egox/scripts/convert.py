@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 from pathlib import Path
 
@@ -102,6 +103,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"egox-convert: error: {err}", file=sys.stderr)
         return 1
     print(summary.describe())
+    if args.converter == "lerobot":
+        from lerobot_egox.dataset_converters.lerobot_robot import v30_copy_path
+
+        shutil.rmtree(v30_copy_path(args.root.absolute()), ignore_errors=True)
     if args.push_to_hub:
         from lerobot_egox.dataset_converters.hub import push_dataset
 

@@ -130,3 +130,27 @@ def test_v21_source_is_converted_through_lerobot_first(joint_space_dataset: Path
     for key in (layout.STATE_KEY, layout.ACTION_KEY, layout.STATE_MASK_KEY):
         np.testing.assert_allclose(old[key], new[key], atol=1e-6)
     assert sorted(p.relative_to(v21) for p in v21.rglob("*")) == before  # the source is left as it was
+
+
+def test_image_camera_features_are_read_from_parquet(mapping_file: Path, tmp_path: Path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_egox.dataset_converters.lerobot_robot import source_episodes
+
+    vector = {"dtype": "float32", "shape": (7,), "names": SOURCE_NAMES}
+    camera = {"dtype": "image", "shape": (48, 48, 3), "names": ["height", "width", "channels"]}
+    features = {"observation.state": vector, "action": vector, "observation.images.front": camera}
+    src = tmp_path / "images_src"
+    dataset = LeRobotDataset.create("test/images", fps=15, features=features, root=src, use_videos=False)
+    state, action = joint_trajectory(0, 6)
+    for i in range(6):
+        image = np.full((48, 48, 3), 40 * i, dtype=np.uint8)
+        dataset.add_frame(
+            {"observation.state": state[i], "action": action[i], "observation.images.front": image, "task": "t"}
+        )
+    dataset.save_episode()
+    dataset.finalize()
+    episodes, _ = source_episodes(src, "z1", mapping_file, (32, 32))
+    frames = list(episodes[0].frames())
+    assert [int(f["image"].mean()) for f in frames] == [40 * i for i in range(6)]
+    assert all(f["image"].shape == (32, 32, 3) for f in frames)
