@@ -341,3 +341,24 @@ def test_paper_preset_builds_and_trains_a_step(two_embodiment_dataset):
     loss, info = policy.forward(batch)
     loss.backward()
     assert torch.isfinite(loss) and info["dream_loss"] > 0
+
+
+def test_a_merged_dataset_gives_each_embodiment_its_own_statistics(tmp_path):
+    from lerobot_egox.merging import merge_datasets
+    from lerobot_egox.synthetic import write_synthetic_dataset
+
+    parts = {
+        name: write_synthetic_dataset(tmp_path / name, embodiments=(name,), episodes=1, frames=16, seed=seed)
+        for name, seed in (("xarm7", 4), ("g1", 5))
+    }
+    merged = merge_datasets(list(parts.values()), tmp_path / "merged", repo_id="local/merged")
+    policy = build_policy(merged, repo_id="local/merged", dream_offsets=[4, 8]).train()
+    assert policy.config.embodiments == ["g1", "xarm7"]
+    for name, root in parts.items():
+        own = valid_stats(dataset_meta(root, f"local/{name}").stats, layout.STATE_KEY, name)
+        torch.testing.assert_close(
+            policy.embodiment_modules[name].normalizer.state_mean, torch.as_tensor(own["mean"]), atol=1e-5, rtol=1e-5
+        )
+    batch = next(b for b in training_batches(policy, merged, 12, "local/merged") if _ids(b).unique().numel() == 2)
+    loss, info = policy.forward(batch)
+    assert torch.isfinite(loss) and info["dream_loss"] > 0
