@@ -1,0 +1,108 @@
+"""``egox-demo``: the whole EgoX loop on one small job, with the stock LeRobot CLIs doing training and evaluation.
+
+1. record scripted-expert demonstrations in MuJoCo (``egox-collect``),
+2. check them against the contract (``egox-validate``) and save a rerun recording of one episode (``egox-viz``),
+3. train MXT+ on them with ``lerobot-train --policy.type=mxt_plus``,
+4. evaluate the checkpoint in the same task with ``lerobot-eval --env.type=egox``.
+
+The defaults finish in minutes on a 2-core CPU; the success rate of so short a training run is expected to be low.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from lerobot_egox.scripts import collect, validate, viz
+
+BIN = Path(sys.executable).parent
+
+
+def _run(cmd: list[str]) -> None:
+    print("\n$ " + " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="egox-demo", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--root", type=Path, default=Path("outputs/demo"), help="folder for every output")
+    parser.add_argument("--embodiment", default="xarm7")
+    parser.add_argument("--task", default="sort")
+    parser.add_argument("--episodes", type=int, default=6, help="expert demonstrations to record")
+    parser.add_argument("--steps", type=int, default=300, help="lerobot-train optimisation steps")
+    parser.add_argument("--eval_episodes", type=int, default=2)
+    args = parser.parse_args(argv)
+
+    root = args.root.absolute()
+    name = f"{args.embodiment}_{args.task}"
+    data = root / "data" / name
+    if not data.exists():
+        print(f"[1/4] recording {args.episodes} expert episodes of {args.embodiment} {args.task}", flush=True)
+        collect.main(
+            [
+                "--embodiment",
+                args.embodiment,
+                "--task",
+                args.task,
+                "--episodes",
+                str(args.episodes),
+                "--root",
+                str(data),
+            ]
+        )
+    print("[2/4] validating and visualising", flush=True)
+    if validate.main(["--root", str(data)]) != 0:
+        return 1
+    viz.main(["--root", str(data), "--episode", "0", "--save", str(root / f"{name}_episode0.rrd")])
+
+    train_dir = root / "train" / f"mxt_plus_{name}"
+    if not train_dir.exists():
+        print(f"[3/4] training MXT+ for {args.steps} steps with lerobot-train", flush=True)
+        _run(
+            [
+                str(BIN / "lerobot-train"),
+                f"--dataset.repo_id=local/{name}",
+                f"--dataset.root={data}",
+                "--policy.type=mxt_plus",
+                "--policy.push_to_hub=false",
+                "--policy.device=cpu",
+                f"--steps={args.steps}",
+                "--batch_size=16",
+                "--num_workers=1",
+                f"--save_freq={args.steps}",
+                "--log_freq=50",
+                "--wandb.enable=false",
+                f"--output_dir={train_dir}",
+            ]
+        )
+    eval_dir = root / "eval" / f"mxt_plus_{name}"
+    print("[4/4] evaluating with lerobot-eval", flush=True)
+    shutil.rmtree(eval_dir, ignore_errors=True)  # lerobot-eval refuses an existing output dir
+    _run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={train_dir / 'checkpoints' / 'last' / 'pretrained_model'}",
+            "--policy.device=cpu",
+            "--env.type=egox",
+            f"--env.embodiment={args.embodiment}",
+            f"--env.task={args.task}",
+            f"--eval.n_episodes={args.eval_episodes}",
+            "--eval.batch_size=1",
+            f"--output_dir={eval_dir}",
+        ]
+    )
+    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    print(
+        f"\nEgoX demo done: data {data}, rerun recording {root / f'{name}_episode0.rrd'}, "
+        f"policy {train_dir}, evaluation {eval_dir}: success {overall.get('pc_success')}% "
+        f"over {args.eval_episodes} episodes after {args.steps} training steps"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
