@@ -33,6 +33,7 @@ from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.merging import merge_datasets
 
 DEFAULT_SHARD_EPISODES = 50
+PROGRESS_EVERY = 100  # frames between progress-bar refreshes inside an episode
 MANIFEST = "progress.json"
 _log = logging.getLogger(__name__)
 
@@ -101,13 +102,16 @@ def _open_manifest(work: Path, run_key: dict, resume: bool) -> dict:
     return manifest
 
 
-def _convert_episode(writer: EgoXDatasetWriter, episode: SourceEpisode) -> int:
-    """Write one episode; returns its frame count. EgoXDataErrors are re-raised naming the source episode."""
+def _convert_episode(writer: EgoXDatasetWriter, episode: SourceEpisode, on_frames: Callable[[int], None]) -> int:
+    """Write one episode; returns its frame count. EgoXDataErrors are re-raised naming the source episode.
+    ``on_frames`` is called with the episode's frame count every :data:`PROGRESS_EVERY` frames."""
     count = 0
     try:
         for frame in episode.frames():
             writer.add_frame(**frame)
             count += 1
+            if count % PROGRESS_EVERY == 0:
+                on_frames(count)
         if count == 0:
             raise EgoXDataError("no frames", file=episode.name)
         writer.save_episode()
@@ -175,7 +179,10 @@ def convert(
         try:
             for episode in pending[first : first + shard_episodes]:
                 try:
-                    frames += _convert_episode(writer, episode)
+                    done_frames = frames + sum(s["frames"] for s in manifest["shards"])
+                    frames += _convert_episode(
+                        writer, episode, lambda n, base=done_frames: bar.set_postfix(frames=base + n)
+                    )
                     written.append(episode.name)
                 except EgoXDataError as err:
                     if not skip_bad:
@@ -183,7 +190,8 @@ def convert(
                     _log.warning("skipping %s: %s", episode.name, err)
                     skipped.append({"episode": episode.name, "error": str(err)})
                 bar.update(1)
-                bar.set_postfix(frames=frames + sum(s["frames"] for s in manifest["shards"]), skipped=len(skipped))
+                total = frames + sum(s["frames"] for s in manifest["shards"])
+                bar.set_postfix(frames=total, skipped=len(manifest["skipped"]) + len(skipped))
             if written:
                 writer.finalize()
             else:

@@ -154,3 +154,27 @@ def test_image_camera_features_are_read_from_parquet(mapping_file: Path, tmp_pat
     frames = list(episodes[0].frames())
     assert [int(f["image"].mean()) for f in frames] == [40 * i for i in range(6)]
     assert all(f["image"].shape == (32, 32, 3) for f in frames)
+
+
+def test_ee_space_columns_map_directly(joint_space_dataset: Path, tmp_path: Path):
+    from lerobot_egox.dataset_converters.lerobot_robot import source_episodes
+
+    # Read the first seven columns as an EE pose already in F_u: xyz + quaternion (w, x, y, z); no model needed.
+    mapping = {
+        "camera": "observation.images.front",
+        "robot_joints": {"columns": SOURCE_NAMES[:6]},
+        "ee": {"right": {"state_columns": list(range(7)), "action_columns": SOURCE_NAMES, "format": "xyz_quat"}},
+    }
+    path = tmp_path / "direct.json"
+    path.write_text(json.dumps(mapping))
+    episodes, _ = source_episodes(joint_space_dataset, "z1", path, (32, 32))
+    frames = list(episodes[1].frames())
+    state, action = joint_trajectory(1, 40)
+    for k, frame in enumerate(frames):
+        s, a = state[2 * k].astype(np.float64), action[2 * k].astype(np.float64)
+        np.testing.assert_allclose(frame["state"]["right_ee_pose"][:3, 3], s[:3], atol=1e-6)
+        np.testing.assert_allclose(
+            frame["state"]["right_ee_pose"][:3, :3], geometry.matrix_from_quat(s[3:7]), atol=1e-6
+        )
+        np.testing.assert_allclose(frame["action"]["right_ee_pose"][:3, 3], a[:3], atol=1e-6)
+        assert frame["state"]["right_ee_keypoints"] is None  # no keypoints without a model
