@@ -18,18 +18,18 @@ from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 
 SPEED = 0.3  # m/s of the end effector between key poses
+UP = np.array([0.0, 0.0, 1.0])
 PALM_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # hand x forward, palm facing down
 
 
 @dataclass
 class KeyPose:
-    """A world-frame end-effector key pose reached after ``steps`` control steps."""
+    """A world-frame end-effector key pose (position, rotation) and grip, reached after ``steps`` control steps."""
 
     pos: np.ndarray
-    yaw: float
+    rot: np.ndarray
     grip: float
     steps: int
-    roll: float = 0.0
 
 
 def rot_z(angle: float) -> np.ndarray:
@@ -37,14 +37,32 @@ def rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def rot_x(angle: float) -> np.ndarray:
+def rot_y(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def face_yaw(yaw: float) -> float:
     """The yaw in [-pi/4, pi/4] aligned with a face normal of a square object at ``yaw``."""
     return float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+
+
+def yaw_of(rotation: np.ndarray) -> float:
+    return float(np.arctan2(rotation[1, 0], rotation[0, 0]))
+
+
+def slerp(r0: np.ndarray, r1: np.ndarray, a: float) -> np.ndarray:
+    """Rotation a fraction ``a`` of the way from ``r0`` to ``r1`` (shortest path)."""
+    q0, q1 = geometry.quat_from_matrix(r0), geometry.quat_from_matrix(r1)
+    dot = float(q0 @ q1)
+    if dot < 0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + a * (q1 - q0)
+    else:
+        theta = np.arccos(dot)
+        q = (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
+    return geometry.matrix_from_quat(q)
 
 
 class Expert:
@@ -59,29 +77,31 @@ class Expert:
         self._closed = ctrl.keypoints(self.ee, np.array(self.ee.closed_posture))
         world_ee = env.world_from_site(self.ee.ee_site)
         self._pos = world_ee[:3, 3].copy()
-        self._yaw = 0.0
+        self._rot = world_ee[:3, :3].copy()
         self._grip = 0.0
-        self._roll = 0.0
-        self._home = self._pos.copy()
+        self._home = (self._pos.copy(), self._rot.copy())
         self._queue: deque[KeyPose] = deque()
-        self._segment: list[tuple[np.ndarray, float, float, float]] = []
+        self._segment: list[tuple[np.ndarray, np.ndarray, float]] = []
         self.done = False
 
     # ---- planning helpers ------------------------------------------------------------------------------
-    def move(self, pos, yaw: float | None = None, grip: float | None = None, roll: float | None = None, speed=SPEED):
-        """Queue a key pose, timed from the distance at a randomised speed (at least 2 steps)."""
-        last = self._queue[-1] if self._queue else KeyPose(self._pos, self._yaw, self._grip, 0, self._roll)
+    def _last(self) -> KeyPose:
+        return self._queue[-1] if self._queue else KeyPose(self._pos, self._rot, self._grip, 0)
+
+    def move(self, pos, rot: np.ndarray | None = None, grip: float | None = None, speed: float = SPEED) -> None:
+        """Queue a key pose, timed from the distance (and rotation) at a randomised speed (at least 2 steps)."""
+        last = self._last()
         pos = np.asarray(pos, dtype=float)
-        yaw = last.yaw if yaw is None else yaw
+        rot = last.rot if rot is None else rot
         grip = last.grip if grip is None else grip
-        roll = last.roll if roll is None else roll
-        dist = np.linalg.norm(pos - last.pos) + 0.08 * abs(yaw - last.yaw) + 0.08 * abs(roll - last.roll)
+        angle = np.arccos(np.clip((np.trace(last.rot.T @ rot) - 1) / 2, -1.0, 1.0))
+        dist = np.linalg.norm(pos - last.pos) + 0.1 * angle
         steps = max(2, int(np.ceil(dist / (speed * self.rng.uniform(0.75, 1.25)) * layout.FPS)))
-        self._queue.append(KeyPose(pos, yaw, grip, steps, roll))
+        self._queue.append(KeyPose(pos, rot, grip, steps))
 
     def grip(self, value: float, steps: int = 8) -> None:
-        last = self._queue[-1] if self._queue else KeyPose(self._pos, self._yaw, self._grip, 0, self._roll)
-        self._queue.append(KeyPose(last.pos, last.yaw, value, steps + int(self.rng.integers(0, 3)), last.roll))
+        last = self._last()
+        self._queue.append(KeyPose(last.pos, last.rot, value, steps + int(self.rng.integers(0, 3))))
 
     def jitter(self, scale: float = 0.003) -> np.ndarray:
         return self.rng.uniform(-scale, scale, size=3) * np.array([1.0, 1.0, 0.3])
@@ -96,29 +116,27 @@ class Expert:
         if not self._segment:
             if not self._queue and not self.done and not self.plan():
                 self.done = True
-                self.move(self._home, 0.0, 0.0, 0.0)
+                self.move(*self._home, grip=0.0)
             if self._queue:
                 key = self._queue.popleft()
-                start = (self._pos, self._yaw, self._grip, self._roll)
+                start = (self._pos, self._rot, self._grip)
                 for k in range(1, key.steps + 1):
                     a = k / key.steps
                     a = a * a * (3 - 2 * a)  # smooth start and stop
                     self._segment.append(
                         (
                             start[0] + (key.pos - start[0]) * a,
-                            start[1] + (key.yaw - start[1]) * a,
+                            slerp(start[1], key.rot, a),
                             start[2] + (key.grip - start[2]) * a,
-                            start[3] + (key.roll - start[3]) * a,
                         )
                     )
         if self._segment:
-            self._pos, self._yaw, self._grip, self._roll = self._segment.pop(0)
-        return self.action(self._pos, self._yaw, self._grip, self._roll)
+            self._pos, self._rot, self._grip = self._segment.pop(0)
+        return self.action(self._pos, self._rot, self._grip)
 
-    def action(self, pos: np.ndarray, yaw: float, grip: float, roll: float = 0.0) -> np.ndarray:
+    def action(self, pos: np.ndarray, rot: np.ndarray, grip: float) -> np.ndarray:
         """The EgoX action for a world EE target and a grip level."""
-        world_target = geometry.se3(rot_z(yaw) @ rot_x(roll) @ PALM_DOWN, pos)
-        fu_target = geometry.se3_inverse(self.env.world_from_fu()) @ world_target
+        fu_target = geometry.se3_inverse(self.env.world_from_fu()) @ geometry.se3(rot, pos)
         action = np.zeros(layout.ACTION.size, dtype=np.float32)
         off = layout.ACTION.offsets
         action[off[f"{self.ee.side}_ee_pose"]] = geometry.pose9_from_transform(fu_target)
@@ -126,6 +144,9 @@ class Expert:
         start = off[f"{self.ee.side}_ee_keypoints"].start
         action[start : start + keypoints.size] = keypoints.reshape(-1)
         return action * self.env.robot.spec.action_mask
+
+    def palm_down(self, yaw: float) -> np.ndarray:
+        return rot_z(yaw) @ PALM_DOWN
 
 
 class SortExpert(Expert):
@@ -146,7 +167,7 @@ class SortExpert(Expert):
             block, self._holding = self._holding, None
             offset = data.body(block.body).xpos[:2] - data.site(self.ee.ee_site).xpos[:2]
             target = data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]][:2] - offset
-            self.move(np.array([*target, carry_z]) + self.jitter(), self._yaw)
+            self.move(np.array([*target, carry_z]) + self.jitter())
             self.move([*target, carry_z - 0.05], speed=0.15)
             self.grip(0.0, steps=8)
             self.move([*target, carry_z], speed=0.2)
@@ -156,17 +177,101 @@ class SortExpert(Expert):
         block = task.blocks[self._todo.pop(0)]
         pos = data.body(block.body).xpos.copy()
         xmat = data.body(block.body).xmat
-        yaw = face_yaw(float(np.arctan2(xmat[3], xmat[0])))
-        grasp_z = max(pos[2] + depth, TABLE_HEIGHT + depth + 0.027)
-        self.move(np.array([*pos[:2], carry_z]) + self.jitter(), yaw, 0.0)
-        self.move(np.array([*pos[:2], grasp_z]) + self.jitter(0.002), yaw, speed=0.2)
+        yaw = face_yaw(yaw_of(xmat.reshape(3, 3)))
+        grasp_z = max(pos[2] + depth, TABLE_HEIGHT + depth + 0.017)
+        self.move(np.array([*pos[:2], carry_z]) + self.jitter(), self.palm_down(yaw), 0.0)
+        self.move(np.array([*pos[:2], grasp_z]) + self.jitter(0.002), speed=0.2)
         self.grip(1.0, steps=10)
-        self.move([*pos[:2], carry_z], yaw, speed=0.2)
+        self.move([*pos[:2], carry_z], speed=0.2)
         self._holding = block
         return True
 
 
-EXPERTS = {"sort": SortExpert}
+class ScoopExpert(Expert):
+    """Grasp the scoop's handle, drag the tilted dish through the litter, lift it tipped back, dump it over the bin,
+    and set the scoop back on the ledge. Scoop poses are planned for the scoop and mapped to the hand through the
+    hand-to-scoop transform measured after the grasp."""
+
+    def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str = "right") -> None:
+        super().__init__(env, rng, side)
+        self._phase = "grasp"
+
+    def _scoop(self) -> np.ndarray:
+        body = self.env.data.body("obj_scoop")
+        return geometry.se3(body.xmat.reshape(3, 3), body.xpos)
+
+    def _move_scoop(self, pos, pitch: float, speed: float = SPEED) -> None:
+        """Queue the hand pose that puts the scoop frame at ``pos`` with the dish pitched ``pitch`` (front down)."""
+        world_scoop = geometry.se3(rot_y(pitch), np.asarray(pos, dtype=float))
+        world_palm = world_scoop @ self._scoop_from_palm
+        self.move(world_palm[:3, 3], world_palm[:3, :3], speed=speed)
+
+    def plan(self) -> bool:
+        from lerobot_egox.envs import scoop
+
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        depth = self.ee.grasp_depth
+        if self._phase == "grasp":
+            scoop_pose = self._scoop()
+            grip = geometry.transform_points(scoop_pose, np.array([[scoop.GRIP_X, 0.0, scoop.GRIP_Z]]))[0]
+            rot = self.palm_down(yaw_of(scoop_pose[:3, :3]) + np.pi / 2)  # fingers along the handle
+            self.move(grip + UP * (depth + 0.08) + self.jitter(), rot, 0.0)
+            self.move(grip + UP * depth + self.jitter(0.002), speed=0.2)
+            self.grip(1.0, steps=10)
+            self.move(grip + UP * (depth + 0.07), speed=0.15)
+            self._phase = "grasped"
+            return True
+        if self._phase == "grasped":
+            palm = self.env.world_from_site(self.ee.ee_site)
+            self._scoop_from_palm = geometry.se3_inverse(self._scoop()) @ palm
+            self._lanes = list(self.rng.permutation([-0.03, 0.03]))
+            self._phase = "scoop"
+        if self._phase == "scoop":
+            self._scoop_pass(self._lanes.pop(0))
+            if not self._lanes:
+                self._phase = "return"
+            return True
+        if self._phase == "return":
+            rest = task.rest_pose(model, data)
+            self._move_scoop(rest + UP * 0.06, 0.0, speed=0.25)
+            self._move_scoop(rest + UP * 0.005, 0.0, speed=0.1)
+            self._phase = "release"
+            return True
+        if self._phase == "release":
+            self.grip(0.0, steps=8)
+            self.move(self._last().pos + UP * 0.08, speed=0.15)
+            self._phase = "done"
+            return True
+        return False
+
+    def _scoop_pass(self, lane: float) -> None:
+        """One pass: lower the front-down dish at the near wall, drag it to the far wall, tip it back, lift it,
+        tip it out over the bin."""
+        from lerobot_egox.envs import scoop
+
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        box = task.box_pos(model, data)
+        floor = box[2] + scoop.BOX_WALL
+        dx = scoop.DISH[0]
+        lip_pitch = 0.12 + self.rng.uniform(-0.03, 0.03)
+        start_x = box[0] - scoop.BOX_INNER[0] + dx + 0.008
+        end_x = box[0] + scoop.BOX_INNER[0] - dx - 0.012
+        y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
+        low = floor + dx * np.sin(lip_pitch) + 0.002
+        top = box[2] + scoop.BOX_HEIGHT
+        self._move_scoop([start_x, y, top + 0.05], lip_pitch, speed=0.25)
+        self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
+        self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
+        self._move_scoop([end_x, y, low + 0.01], -0.4, speed=0.1)
+        self._move_scoop([end_x - 0.02, y, top + 0.1], -0.4, speed=0.2)
+        bin_pos = task.bin_pos(model, data)
+        over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
+        self._move_scoop(over, -0.4, speed=0.25)
+        self._move_scoop(over, 0.9 + self.rng.uniform(-0.1, 0.1), speed=0.2)
+        self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2)
+
+
+EXPERTS = {"sort": SortExpert, "scoop": ScoopExpert}
 
 
 def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:

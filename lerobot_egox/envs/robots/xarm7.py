@@ -87,7 +87,7 @@ def build() -> RobotModel:
         ee_joints=hand_joints,
         open_posture=leap_hand.posture(closed=False),
         closed_posture=leap_hand.posture(closed=True),
-        grasp_depth=0.075,
+        grasp_depth=0.085,
     )
     home = dict(HOME) | dict(zip(hand_joints, effector.open_posture, strict=True))
     return RobotModel(
