@@ -24,6 +24,8 @@ from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.statistics import RunningStats
 
 ROTATION_TOLERANCE = 1e-3
+# The AV1 encoder prints a page of configuration on every episode unless told otherwise; keep errors.
+os.environ.setdefault("SVT_LOG", "1")
 
 SlotValues = dict[str, Any]
 SlotValidity = dict[str, bool | np.ndarray] | None
@@ -257,6 +259,9 @@ class EgoXDatasetWriter:
         if not self._episodes:
             raise EgoXDataError("no episodes were saved; refusing to write an empty dataset", file=str(self.root))
         self.dataset.finalize()
+        images = self._staging / "images"
+        if images.is_dir() and not any(p.is_file() for p in images.rglob("*")):
+            shutil.rmtree(images)  # LeRobot's temporary frame folder, empty once videos are encoded
         stats = load_stats(self._staging) or {}
         for embodiment, by_key in self._stats.items():
             for key, running in by_key.items():
