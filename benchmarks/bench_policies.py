@@ -1,9 +1,11 @@
 """MXT+, MXT and stock ACT side by side on one EgoX dataset and batch size.
 
-For each policy (each in its own process, so peak memory is its own): data loading samples/s through a LeRobot
-DataLoader with the policy's delta indices, training samples/s of the update step (forward, backward, optimizer
-step, ``policy.update()``) on preloaded batches, the same including loading, peak RSS, parameter count, and
-inference latency per action chunk (batch 1). Prints a table and optionally writes JSON.
+For each policy, in its own process (so peak memory is its own): parameters, data-loading samples/s through a
+LeRobot DataLoader with the policy's delta indices, and peak RSS over a few training steps. Then, in one process
+that alternates between the policies (so load from other processes hits all of them alike): the training update
+step (forward, backward, clip, optimizer step, ``policy.update()``) on preloaded batches as samples/s, the same
+including the measured loading time, and the inference latency per action chunk (batch 1, lerobot-eval inputs).
+Prints a table and optionally writes JSON.
 
     .venv/bin/python benchmarks/bench_policies.py                      # small preset, 96x96, batch 8
     .venv/bin/python benchmarks/bench_policies.py --preset paper --policies mxt_plus,mxt
@@ -43,93 +45,122 @@ def _policy_config(policy_type: str, preset: str):
     return make_policy_config(policy_type, **kwargs)
 
 
-def _measure(policy_type: str, root: Path, args: argparse.Namespace) -> dict:
-    """Run in a fresh process: every figure for one policy."""
-    import torch
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
+class _Bench:
+    """One policy built as lerobot-train builds it, its optimizer, preloaded batches and timing helpers."""
 
-    import lerobot_egox  # noqa: F401  (registers mxt_plus / mxt)
-    from lerobot_egox import layout
+    def __init__(self, policy_type: str, root: Path, args: argparse.Namespace) -> None:
+        import torch
+        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+        from lerobot.datasets.factory import resolve_delta_timestamps
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    torch.manual_seed(0)
-    rss_start = _rss_mb()
-    meta = LeRobotDatasetMetadata(REPO_ID, root=root)
-    config = _policy_config(policy_type, args.preset)
-    policy = make_policy(config, ds_meta=meta)
-    pre, _ = make_pre_post_processors(policy.config, dataset_stats=meta.stats)
-    dataset = LeRobotDataset(
-        REPO_ID, root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta), return_uint8=True
-    )
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=args.batch_size,
-        shuffle=True,
-        drop_last=True,
-        num_workers=args.num_workers,
-        persistent_workers=args.num_workers > 0,
-        generator=torch.Generator().manual_seed(0),
-    )
+        import lerobot_egox  # noqa: F401  (registers mxt_plus / mxt)
+        from lerobot_egox import layout
 
-    def batches():
-        while True:
-            for batch in loader:
-                batch[layout.IMAGE_KEY] = batch[layout.IMAGE_KEY].float() / 255.0
-                yield pre(batch)
+        torch.manual_seed(0)
+        self.policy_type = policy_type
+        meta = LeRobotDatasetMetadata(REPO_ID, root=root)
+        self.policy = make_policy(_policy_config(policy_type, args.preset), ds_meta=meta)
+        pre, _ = make_pre_post_processors(self.policy.config, dataset_stats=meta.stats)
+        dataset = LeRobotDataset(
+            REPO_ID, root=root, delta_timestamps=resolve_delta_timestamps(self.policy.config, meta), return_uint8=True
+        )
+        loader = torch.utils.data.DataLoader(
+            dataset,
+            batch_size=args.batch_size,
+            shuffle=True,
+            drop_last=True,
+            num_workers=args.num_workers,
+            persistent_workers=args.num_workers > 0,
+            generator=torch.Generator().manual_seed(0),
+        )
 
-    stream = batches()
-    next(stream)  # start the workers
-    n_load = args.load_batches
-    start = time.perf_counter()
-    preloaded = list(itertools.islice(stream, n_load))
-    load_s = (time.perf_counter() - start) / n_load
+        def batches():
+            while True:
+                for batch in loader:
+                    batch[layout.IMAGE_KEY] = batch[layout.IMAGE_KEY].float() / 255.0
+                    yield pre(batch)
 
-    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
-    steps = args.act_steps if policy_type == "act" else args.steps
-    policy.train()
-
-    def train_step(batch) -> None:
-        loss, _ = policy.forward(batch)
-        optimizer.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), policy.config.get_optimizer_preset().grad_clip_norm)
-        optimizer.step()
-        if hasattr(policy, "update"):
-            policy.update()
-
-    for batch in preloaded[: args.warmup]:
-        train_step(batch)
-    step_times = []
-    for batch in itertools.islice(itertools.cycle(preloaded), steps):
+        stream = batches()
+        next(stream)  # start the workers
         start = time.perf_counter()
-        train_step(batch)
-        step_times.append(time.perf_counter() - start)
-    step_s = statistics.median(step_times)
+        self.batches = list(itertools.islice(stream, args.load_batches))
+        self.load_s = (time.perf_counter() - start) / args.load_batches  # per batch
+        preset = self.policy.config.get_optimizer_preset()
+        self.optimizer = preset.build(self.policy.get_optim_params())
+        self.grad_clip_norm = preset.grad_clip_norm
+        self.frame = _eval_frame(self.batches[0])
+        self._cycle = itertools.cycle(self.batches)
+        self.step_times: list[float] = []
+        self.latencies: list[float] = []
 
-    policy.eval()
-    frame = _eval_frame(preloaded[0])
-    latencies = []
-    with torch.no_grad():
-        for i in range(args.latency_runs + 3):
+    def train_step(self, timed: bool = True) -> None:
+        """What lerobot-train's update_policy does: forward, backward, clip, optimizer step, ``policy.update()``."""
+        import torch
+
+        self.policy.train()
+        start = time.perf_counter()
+        loss, _ = self.policy.forward(next(self._cycle))
+        self.optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip_norm)
+        self.optimizer.step()
+        if hasattr(self.policy, "update"):
+            self.policy.update()
+        if timed:
+            self.step_times.append(time.perf_counter() - start)
+
+    def infer(self, timed: bool = True) -> None:
+        """One action chunk for one lerobot-eval style observation."""
+        import torch
+
+        self.policy.eval()
+        with torch.no_grad():
             start = time.perf_counter()
-            policy.predict_action_chunk(frame)
-            if i >= 3:
-                latencies.append(time.perf_counter() - start)
+            self.policy.predict_action_chunk(self.frame)
+            if timed:
+                self.latencies.append(time.perf_counter() - start)
+
+
+def _measure(policy_type: str, root: Path, args: argparse.Namespace) -> dict:
+    """Run in a fresh process for one policy: parameters, data loading, peak RSS over a few training steps."""
+    bench = _Bench(policy_type, root, args)
+    for _ in range(args.warmup + args.act_steps):
+        bench.train_step()
     return {
         "policy": policy_type,
-        "params_m": sum(p.numel() for p in policy.parameters()) / 1e6,
-        "train_samples_per_s": args.batch_size / step_s,
-        "step_ms": 1000 * step_s,
-        "load_samples_per_s": args.batch_size / load_s,
-        "train_with_loading_samples_per_s": args.batch_size / (step_s + load_s),
+        "params_m": sum(p.numel() for p in bench.policy.parameters()) / 1e6,
+        "load_samples_per_s": args.batch_size / bench.load_s,
         "peak_rss_mb": _rss_mb(),
-        "peak_rss_over_start_mb": _rss_mb() - rss_start,
-        "latency_ms_median": 1000 * statistics.median(latencies),
-        "latency_ms_p10_p90": [1000 * q for q in statistics.quantiles(latencies, n=10)[::8]],
-        "chunk_size": policy.config.chunk_size,
+        "chunk_size": bench.policy.config.chunk_size,
     }
+
+
+def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -> dict[str, dict]:
+    """Training step and inference times of all policies in one process, alternating, so that load from other
+    processes on the machine hits every policy alike. ACT does one step per round, MXT+/MXT ``--round`` steps."""
+    benches = [_Bench(t, root, args) for t in policy_types]
+    for bench in benches:
+        for _ in range(args.warmup):
+            bench.train_step(timed=False)
+            bench.infer(timed=False)
+    for _ in range(args.rounds):
+        for bench in benches:
+            for _ in range(1 if bench.policy_type == "act" else args.round):
+                bench.train_step()
+                bench.infer()
+    out = {}
+    for bench in benches:
+        step_s = statistics.median(bench.step_times)
+        out[bench.policy_type] = {
+            "steps_timed": len(bench.step_times),
+            "step_ms": 1000 * step_s,
+            "train_samples_per_s": args.batch_size / step_s,
+            "latency_ms_median": 1000 * statistics.median(bench.latencies),
+            "latency_ms_p10_p90": [1000 * q for q in statistics.quantiles(bench.latencies, n=10)[::8]],
+        }
+    return out
 
 
 def _eval_frame(batch: dict) -> dict:
@@ -163,16 +194,25 @@ def _write_dataset(root: Path, args: argparse.Namespace) -> None:
     )
 
 
+def _run_worker(root: Path, forwarded: list[str], *worker_args: str) -> object:
+    cmd = [sys.executable, __file__, *forwarded, "--root", str(root), *worker_args]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise SystemExit(f"{' '.join(worker_args)} failed:\n{proc.stderr[-3000:]}")
+    return json.loads(lines[-1][len("RESULT ") :])
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policies", default="mxt_plus,mxt,act")
     parser.add_argument("--preset", default="small", help="MXT+/MXT size preset (small or paper)")
     parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--steps", type=int, default=30, help="timed training steps for MXT+ and MXT")
-    parser.add_argument("--act-steps", type=int, default=6, help="timed training steps for ACT (slow)")
+    parser.add_argument("--rounds", type=int, default=8, help="interleaved timing rounds")
+    parser.add_argument("--round", type=int, default=5, help="MXT+/MXT training steps per round (ACT: 1)")
+    parser.add_argument("--act-steps", type=int, default=3, help="training steps of the peak-memory runs")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--load-batches", type=int, default=10)
-    parser.add_argument("--latency-runs", type=int, default=30)
     parser.add_argument("--num-workers", type=int, default=0)
     parser.add_argument("--image-size", type=int, default=96)
     parser.add_argument("--embodiments", default="xarm7,g1")
@@ -181,10 +221,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--root", type=Path, help="an existing dataset written for this benchmark (else a temp one)")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--interleave", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
         print("RESULT " + json.dumps(_measure(args.worker, args.root, args)), flush=True)
+        return
+    if args.interleave:
+        print("RESULT " + json.dumps(_interleave(args.interleave.split(","), args.root, args)), flush=True)
         return
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -192,14 +236,12 @@ def main(argv: list[str] | None = None) -> None:
         if args.root is None:
             _write_dataset(root, args)
         forwarded = [a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("--root")]
-        results = []
-        for policy_type in args.policies.split(","):
-            cmd = [sys.executable, __file__, *forwarded, "--root", str(root), "--worker", policy_type]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
-            if proc.returncode != 0 or not lines:
-                raise SystemExit(f"{policy_type} failed:\n{proc.stderr[-3000:]}")
-            results.append(json.loads(lines[-1][len("RESULT ") :]))
+        results = [_run_worker(root, forwarded, "--worker", policy_type) for policy_type in args.policies.split(",")]
+        timings = _run_worker(root, forwarded, "--interleave", args.policies)
+    for result in results:
+        result.update(timings[result["policy"]])
+        per_sample_s = 1 / result["train_samples_per_s"] + 1 / result["load_samples_per_s"]
+        result["train_with_loading_samples_per_s"] = 1 / per_sample_s  # loading not overlapped (num_workers 0)
     _report(results, args)
 
 
@@ -209,37 +251,38 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
     print(
         f"EgoX dataset {args.embodiments} {args.image_size}x{args.image_size}, batch {args.batch_size}, "
         f"MXT preset {args.preset}, torch threads {torch.get_num_threads()}, {os.cpu_count()} CPUs, "
-        f"num_workers {args.num_workers}"
+        f"num_workers {args.num_workers}; step and latency medians from one interleaved process"
     )
     header = (
-        f"{'policy':10} {'params(M)':>9} {'train smp/s':>11} {'step ms':>8} {'load smp/s':>10} "
+        f"{'policy':10} {'params(M)':>9} {'train smp/s':>11} {'step ms':>8} {'steps':>5} {'load smp/s':>10} "
         f"{'train+load smp/s':>16} {'peak RSS MB':>11} {'chunk':>5} {'latency ms':>10}"
     )
     print(header)
     for r in results:
         print(
             f"{r['policy']:10} {r['params_m']:9.2f} {r['train_samples_per_s']:11.1f} {r['step_ms']:8.1f} "
-            f"{r['load_samples_per_s']:10.1f} {r['train_with_loading_samples_per_s']:16.1f} "
+            f"{r['steps_timed']:5d} {r['load_samples_per_s']:10.1f} {r['train_with_loading_samples_per_s']:16.1f} "
             f"{r['peak_rss_mb']:11.0f} {r['chunk_size']:5d} {r['latency_ms_median']:10.2f}"
         )
     by = {r["policy"]: r for r in results}
     if "mxt_plus" in by and "act" in by:
         ratio = by["mxt_plus"]["train_samples_per_s"] / by["act"]["train_samples_per_s"]
-        print(f"MXT+ / ACT training samples/s: {ratio:.1f}x (target >= 5x)")
+        with_loading = (
+            by["mxt_plus"]["train_with_loading_samples_per_s"] / by["act"]["train_with_loading_samples_per_s"]
+        )
+        print(f"MXT+ / ACT training samples/s: {ratio:.1f}x, with loading {with_loading:.1f}x (target >= 5x)")
     if "mxt_plus" in by and "mxt" in by:
         extra = by["mxt_plus"]["step_ms"] / by["mxt"]["step_ms"] - 1
         print(f"dreaming adds {100 * extra:.0f}% to MXT's training step time (target <= 30%)")
         lat = by["mxt_plus"]["latency_ms_median"] / by["mxt"]["latency_ms_median"] - 1
+        fmt = lambda r: "-".join(f"{v:.2f}" for v in r["latency_ms_p10_p90"])  # noqa: E731
         print(
-            f"MXT+ vs MXT inference latency: {100 * lat:+.0f}% (p10-p90 MXT+ {by['mxt_plus']['latency_ms_p10_p90']}, "
-            f"MXT {by['mxt']['latency_ms_p10_p90']})"
+            f"MXT+ vs MXT inference latency per chunk: {100 * lat:+.0f}% "
+            f"(p10-p90 ms: MXT+ {fmt(by['mxt_plus'])}, MXT {fmt(by['mxt'])})"
         )
     if args.json:
-        args.json.write_text(
-            json.dumps(
-                {"settings": vars(args) | {"root": None, "json": None}, "results": results}, indent=2, default=str
-            )
-        )
+        settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+        args.json.write_text(json.dumps({"settings": settings, "results": results}, indent=2))
 
 
 if __name__ == "__main__":
