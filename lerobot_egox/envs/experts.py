@@ -19,6 +19,8 @@ from lerobot_egox.envs.robot import TABLE_HEIGHT
 
 SPEED = 0.3  # m/s of the end effector between key poses
 UP = np.array([0.0, 0.0, 1.0])
+PRE_GRASP = 0.35  # grip level while approaching an object: fingers half closed, clear of neighbours
+SWEEP = (0.13, 0.075)  # half extents (along, across) of the area the closing hand sweeps, metres
 PALM_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # hand x forward, palm facing down
 
 
@@ -157,6 +159,18 @@ class SortExpert(Expert):
         self._todo = list(rng.permutation(len(env.task_obj.blocks)))
         self._holding = None
 
+    @staticmethod
+    def grasp_yaw(xy: np.ndarray, yaw: float, others: list[np.ndarray]) -> float:
+        """Of the four face-aligned yaws, the smallest whose closing sweep (along the hand's x) misses the other
+        blocks."""
+        candidates = sorted((yaw + k * np.pi / 2 for k in (-2, -1, 0, 1)), key=abs)
+        for candidate in candidates:
+            axis = np.array([np.cos(candidate), np.sin(candidate)])
+            clear = all(abs((o - xy) @ axis) > SWEEP[0] or abs(np.cross(axis, o - xy)) > SWEEP[1] for o in others)
+            if clear:
+                return float(candidate)
+        return float(candidates[0])
+
     def plan(self) -> bool:
         task = self.env.task_obj
         data, model = self.env.data, self.env.model
@@ -176,10 +190,10 @@ class SortExpert(Expert):
             return False
         block = task.blocks[self._todo.pop(0)]
         pos = data.body(block.body).xpos.copy()
-        xmat = data.body(block.body).xmat
-        yaw = face_yaw(yaw_of(xmat.reshape(3, 3)))
+        others = [data.body(b.body).xpos[:2] for b in task.blocks if b is not block]
+        yaw = self.grasp_yaw(pos[:2], face_yaw(yaw_of(data.body(block.body).xmat.reshape(3, 3))), others)
         grasp_z = max(pos[2] + depth, TABLE_HEIGHT + depth + 0.017)
-        self.move(np.array([*pos[:2], carry_z]) + self.jitter(), self.palm_down(yaw), 0.0)
+        self.move(np.array([*pos[:2], carry_z]) + self.jitter(), self.palm_down(yaw), PRE_GRASP)
         self.move(np.array([*pos[:2], grasp_z]) + self.jitter(0.002), speed=0.2)
         self.grip(1.0, steps=10)
         self.move([*pos[:2], carry_z], speed=0.2)

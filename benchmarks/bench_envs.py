@@ -1,0 +1,140 @@
+"""Simulation figures: env steps/s with and without rendering, egox-collect frames/s, expert success id/ood.
+
+    .venv/bin/python benchmarks/bench_envs.py                      # everything, 50 expert seeds per cell
+    .venv/bin/python benchmarks/bench_envs.py --only speed --steps 200
+    .venv/bin/python benchmarks/bench_envs.py --only experts --seeds 10 --workers 2 --json out.json
+
+Expert success: seeds 0..N-1 per (embodiment, task, variant), the env's default episode length, success and
+the mean final score. Speed: a scripted expert drives the env (so contacts happen), timed over ``--steps`` steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, TASK_NAMES, VARIANTS  # noqa: E402
+
+
+def expert_episode(args: tuple[str, str, str, int]) -> tuple[bool, float, int]:
+    """Run one expert episode without rendering: (success, final score, steps)."""
+    from lerobot_egox.envs.egox_env import EgoXEnv
+    from lerobot_egox.envs.experts import make_expert
+
+    embodiment, task, variant, seed = args
+    env = EgoXEnv(embodiment, task, variant, obs_type="agent_pos")
+    env.reset(seed=seed)
+    expert = make_expert(env, np.random.default_rng(seed))
+    info, steps = {}, 0
+    for steps in range(1, DEFAULT_EPISODE_STEPS[task] + 1):
+        _, _, terminated, _, info = env.step(expert.act())
+        if terminated:
+            break
+    return bool(info["is_success"]), float(info["score"]), steps
+
+
+def bench_speed(embodiment: str, task: str, steps: int, render: bool) -> float:
+    """Env steps per second (expert actions, one env, this process)."""
+    from lerobot_egox.envs.egox_env import EgoXEnv
+    from lerobot_egox.envs.experts import make_expert
+
+    env = EgoXEnv(embodiment, task, "id", obs_type="pixels_agent_pos" if render else "agent_pos")
+    env.reset(seed=0)
+    expert = make_expert(env, np.random.default_rng(0))
+    env.step(expert.act())  # renderer and caches warm
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, _, _ = env.step(expert.act())
+        if terminated:
+            env.reset(seed=1)
+            expert = make_expert(env, np.random.default_rng(1))
+    elapsed = time.perf_counter() - start
+    env.close()
+    return steps / elapsed
+
+
+def bench_collect(embodiment: str, task: str, episodes: int) -> tuple[float, int]:
+    """egox-collect throughput in recorded frames per second (rendering, encoding and writing included)."""
+    from lerobot_egox.scripts.collect import collect
+
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        counts = collect(Path(tmp) / "ds", embodiment, task, episodes=episodes, progress=False)
+        elapsed = time.perf_counter() - start
+    return counts["frames"] / elapsed, counts["frames"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", choices=["speed", "collect", "experts"], default=None)
+    parser.add_argument("--embodiments", nargs="+", default=list(EMBODIMENT_NAMES))
+    parser.add_argument("--tasks", nargs="+", default=list(TASK_NAMES))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    parser.add_argument("--steps", type=int, default=300, help="steps per speed measurement")
+    parser.add_argument("--collect-episodes", type=int, default=2)
+    parser.add_argument("--seeds", type=int, default=50, help="expert episodes per (embodiment, task, variant)")
+    parser.add_argument("--workers", type=int, default=2, help="processes for the expert episodes (<= 2 here)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures to this file")
+    args = parser.parse_args()
+    results: dict = {"cpu_count": os.cpu_count()}
+
+    if args.only in (None, "speed"):
+        print("\n## env steps/s (one env, one process; 96x96 rendering of the main camera)")
+        print(f"{'embodiment':10s} {'task':6s} {'no render':>10s} {'render':>10s}")
+        results["speed"] = {}
+        for emb in args.embodiments:
+            for task in args.tasks:
+                plain = bench_speed(emb, task, args.steps, render=False)
+                rendered = bench_speed(emb, task, args.steps, render=True)
+                results["speed"][f"{emb}/{task}"] = {"no_render": plain, "render": rendered}
+                print(f"{emb:10s} {task:6s} {plain:10.1f} {rendered:10.1f}")
+
+    if args.only in (None, "collect"):
+        print(f"\n## egox-collect frames/s ({args.collect_episodes} successful episodes, 96x96 video)")
+        results["collect"] = {}
+        for emb in args.embodiments:
+            for task in args.tasks:
+                fps, frames = bench_collect(emb, task, args.collect_episodes)
+                results["collect"][f"{emb}/{task}"] = {"frames_per_s": fps, "frames": frames}
+                print(f"{emb:10s} {task:6s} {fps:8.1f} frames/s ({frames} frames)")
+
+    if args.only in (None, "experts"):
+        print(f"\n## expert success over seeds 0..{args.seeds - 1} (no rendering)")
+        print(f"{'embodiment':10s} {'task':6s} {'variant':7s} {'success':>9s} {'score':>6s} {'steps':>6s}")
+        results["experts"] = {}
+        with ProcessPoolExecutor(max_workers=max(1, min(args.workers, 2))) as pool:
+            for emb in args.embodiments:
+                for task in args.tasks:
+                    for variant in args.variants:
+                        jobs = [(emb, task, variant, seed) for seed in range(args.seeds)]
+                        runs = list(pool.map(expert_episode, jobs))
+                        success = sum(r[0] for r in runs)
+                        score = float(np.mean([r[1] for r in runs]))
+                        steps = float(np.mean([r[2] for r in runs]))
+                        failed = [seed for seed, r in enumerate(runs) if not r[0]]
+                        results["experts"][f"{emb}/{task}/{variant}"] = {
+                            "success": success,
+                            "episodes": len(runs),
+                            "mean_score": score,
+                            "mean_steps": steps,
+                            "failed_seeds": failed,
+                        }
+                        print(
+                            f"{emb:10s} {task:6s} {variant:7s} {success:4d}/{len(runs):<4d} {score:6.3f} {steps:6.0f}"
+                            f"  failed seeds: {failed[:10]}"
+                        )
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
