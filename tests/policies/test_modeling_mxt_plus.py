@@ -178,6 +178,17 @@ def test_dream_loss_is_masked_past_the_episode_end(two_embodiment_dataset):
     policy = build_policy(two_embodiment_dataset).train()
     batch = _mixed_batch(policy, two_embodiment_dataset)
     pad_keys = [f"{layout.STATE_KEY}_is_pad", f"{layout.IMAGE_KEY}_is_pad"]
+    assert all(batch[key].shape == (batch[layout.STATE_KEY].shape[0], 3) for key in pad_keys)
+    # LeRobot marks the future frames past an episode's end: the last frame of an episode has no future.
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    meta = dataset_meta(two_embodiment_dataset)
+    dataset = LeRobotDataset(
+        meta.repo_id, root=two_embodiment_dataset, delta_timestamps=resolve_delta_timestamps(policy.config, meta)
+    )
+    last = dataset[meta.episodes["length"][0] - 1]
+    assert last[pad_keys[0]].tolist() == [False, True, True] and last[pad_keys[1]].tolist() == [False, True, True]
     padded = {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}
     for key in pad_keys:
         padded[key][:, 2] = True  # the last offset lies past the episode end for every sample
