@@ -66,12 +66,17 @@ def write_human_recording(directory: Path, minutes: float, video_hw: tuple[int, 
         f.attrs["llm_description"] = "move both hands in front of the head"
     h, w = video_hw
     yy, xx = np.mgrid[0:h, 0:w]
+    patterns = [  # a moving pattern, cycled (generating 18000 distinct frames would dominate the benchmark)
+        av.VideoFrame.from_ndarray(
+            np.stack([(xx + 8 * i) % 256, (yy + 4 * i) % 256, (xx + yy + 6 * i) % 256], -1).astype(np.uint8), "rgb24"
+        )
+        for i in range(32)
+    ]
     with av.open(str(path.with_suffix(".mp4")), "w") as container:
         stream = container.add_stream("libx264", rate=30, options={"preset": "ultrafast"})
         stream.height, stream.width, stream.pix_fmt = h, w, "yuv420p"
         for i in range(n):
-            image = np.stack([(xx + 3 * i) % 256, (yy + i) % 256, (xx + yy + 2 * i) % 256], -1).astype(np.uint8)
-            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+            for packet in stream.encode(patterns[i % len(patterns)]):
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
@@ -133,7 +138,8 @@ def _report(label: str, source_frames: int, result: dict) -> None:
     print(
         f"{label}: {source_frames} source frames -> {result['egox_frames']} EgoX frames in {result['seconds']:.1f} s: "
         f"{fps:.0f} EgoX frames/s ({source_frames / result['seconds']:.0f} source frames/s); "
-        f"peak RSS {result['peak_rss_mb']:.0f} MB ({result['rss_after_imports_mb']:.0f} MB after imports)"
+        f"peak RSS {result['peak_rss_mb']:.0f} MB ({result['rss_after_imports_mb']:.0f} MB after imports)",
+        flush=True,
     )
 
 
@@ -156,13 +162,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for minutes in [m for m in (args.also_minutes, args.minutes) if m]:
+            start = time.perf_counter()
             src = write_human_recording(tmp / f"egodex_{minutes}", minutes, tuple(args.video_size))
+            print(f"(generated the {minutes:g} min recording in {time.perf_counter() - start:.0f} s)", flush=True)
             result = _child("human", src, tmp / f"human_{minutes}", image_size)
             label = f"human (EgoDex layout, {minutes:g} min, {args.video_size[0]}x{args.video_size[1]} H.264)"
             _report(label, int(minutes * 60 * 30), result)
+        start = time.perf_counter()
         src = write_robot_dataset(
             tmp / "robot_src", args.robot_episodes, args.robot_frames, tuple(args.robot_camera_size)
         )
+        print(f"(wrote the robot dataset in {time.perf_counter() - start:.0f} s)", flush=True)
         result = _child("robot", src, tmp / "robot", image_size)
         size = f"{args.robot_camera_size[0]}x{args.robot_camera_size[1]}"
         label = f"robot (LeRobot v3.0 xArm7 joint space, {args.robot_episodes} x {args.robot_frames} frames, {size})"
