@@ -2,8 +2,9 @@
 
 Generates a human recording in the EgoDex layout (30 Hz HDF5 poses + H.264 MP4) of ``--minutes`` minutes and a
 joint-space xArm7 LeRobotDataset (30 fps, the example mapping on the simulated model), then converts each in a
-fresh process and prints EgoX frames/s, source frames/s and the peak resident memory of that process (with the
-memory right after imports, to separate the fixed cost of torch/LeRobot from the conversion's own).
+fresh process and prints EgoX frames/s, source frames/s, the CPU time used (a figure that holds up better than wall
+time on a shared machine) and the peak resident memory of that process (with the memory right after imports, to
+separate the fixed cost of torch/LeRobot from the conversion's own).
 
     python benchmarks/bench_converters.py --minutes 10 --also_minutes 1
 """
@@ -26,6 +27,11 @@ MAPPING = Path(__file__).parents[1] / "lerobot_egox" / "dataset_converters" / "m
 
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def write_human_recording(directory: Path, minutes: float, video_hw: tuple[int, int]) -> Path:
@@ -112,7 +118,7 @@ def run_conversion(kind: str, src: Path, root: Path, image_size: tuple[int, int]
     from lerobot_egox.dataset_converters.run import convert
 
     after_imports = _rss_mb()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), _cpu_seconds()
     if kind == "human":
         episodes, settings = egodex.source_episodes(src, image_size, 0.5), {}
     else:
@@ -122,6 +128,7 @@ def run_conversion(kind: str, src: Path, root: Path, image_size: tuple[int, int]
     return {
         "egox_frames": summary.frames,
         "seconds": seconds,
+        "cpu_seconds": _cpu_seconds() - cpu_start,
         "rss_after_imports_mb": after_imports,
         "peak_rss_mb": _rss_mb(),
     }
@@ -138,6 +145,7 @@ def _report(label: str, source_frames: int, result: dict) -> None:
     print(
         f"{label}: {source_frames} source frames -> {result['egox_frames']} EgoX frames in {result['seconds']:.1f} s: "
         f"{fps:.0f} EgoX frames/s ({source_frames / result['seconds']:.0f} source frames/s); "
+        f"{result['cpu_seconds']:.1f} CPU s ({result['egox_frames'] / result['cpu_seconds']:.0f} frames per CPU s); "
         f"peak RSS {result['peak_rss_mb']:.0f} MB ({result['rss_after_imports_mb']:.0f} MB after imports)",
         flush=True,
     )
