@@ -46,7 +46,7 @@ def _policy_config(policy_type: str, preset: str):
 
 
 class _Bench:
-    """One policy built as lerobot-train builds it, its optimizer, preloaded batches and timing helpers."""
+    """One policy built as lerobot-train builds it, its optimizer, preloaded batches and timed steps."""
 
     def __init__(self, policy_type: str, root: Path, args: argparse.Namespace) -> None:
         import torch

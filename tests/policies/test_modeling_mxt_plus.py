@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from mxt_helpers import build_policy, dataset_meta, training_batches
+from mxt_testing import build_policy, dataset_meta, training_batches
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import get_embodiment

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from lerobot.policies.factory import make_pre_post_processors
-from mxt_helpers import build_policy, dataset_meta
+from mxt_testing import build_policy, dataset_meta
 
 from lerobot_egox import layout
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from mxt_helpers import dataset_meta
+from mxt_testing import dataset_meta
 
 from lerobot_egox import layout
 from lerobot_egox.statistics import valid_stats

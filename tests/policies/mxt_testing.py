@@ -1,4 +1,4 @@
-"""Helpers for the policy tests: policies built the way lerobot-train builds them, and real collated batches."""
+"""Shared code of the policy tests: policies built the way lerobot-train builds them, and real collated batches."""
 
 from __future__ import annotations
 
