@@ -57,10 +57,11 @@ class MXTPlusConfig(PreTrainedConfig):
 
     ``embodiments`` is filled from the training dataset's per-embodiment statistics; finetuning on a dataset with a
     new embodiment appends it (fresh tokenizers and experts). ``action_loss_weights`` maps an action slot name
-    (``right_ee_pose``) or ``<embodiment>.<slot>`` to its loss weight (default 1). ``missing_modality`` chooses how
-    a missing observation modality enters the trunk: excluded by a boolean attention mask, or replaced by a
-    learned placeholder token. ``dream_target`` is ``latent`` (cosine + beta * smooth-L1 of norms against EMA
-    teacher latents) or ``state`` (smooth-L1 against the future normalised joint state).
+    (``right_ee_pose``) or ``<embodiment>.<slot>`` to its loss weight (default 1); ``dream_loss_weights`` maps an
+    embodiment to its dreaming loss weight (default ``dream_loss_weight``). ``missing_modality`` chooses how a
+    missing observation modality enters the trunk: excluded by a boolean attention mask, or replaced by a learned
+    placeholder token. ``dream_target`` is ``latent`` (cosine + beta * smooth-L1 of norms against EMA teacher
+    latents) or ``state`` (smooth-L1 against the future normalised joint state).
     """
 
     n_obs_steps: int = 1
@@ -105,6 +106,8 @@ class MXTPlusConfig(PreTrainedConfig):
     dream_sources: list[str] = field(default_factory=lambda: [DREAM_IMAGE_SOURCE, *DREAM_STATE_SOURCES])
     dream_target: str = "latent"
     dream_loss_weight: float = 0.5
+    # Per-embodiment dreaming loss weights (lambda_dream^e), overriding dream_loss_weight for those embodiments.
+    dream_loss_weights: dict[str, float] = field(default_factory=dict)
     dream_beta: float = 0.1
     # EMA teacher decay alpha: teacher <- alpha * teacher + (1 - alpha) * student after each optimizer step.
     ema_decay: float = 0.99
@@ -147,6 +150,8 @@ class MXTPlusConfig(PreTrainedConfig):
             raise ValueError(f"dream_sources must be a non-empty subset of {allowed}, got {self.dream_sources}")
         if self.dream_target not in DREAM_TARGETS:
             raise ValueError(f"dream_target must be one of {DREAM_TARGETS}, got {self.dream_target!r}")
+        if set(self.dream_loss_weights) - set(EMBODIMENTS):
+            raise ValueError(f"dream_loss_weights keys must be embodiments of {sorted(EMBODIMENTS)}")
         if not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in (0, 1), got {self.ema_decay}")
 

@@ -620,8 +620,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
         return per_sample, count > 0
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """Training loss: sum over embodiments of weighted per-slot action losses plus the weighted dreaming loss
-        (Eq. 16); ``reduction="none"`` gives per-sample losses instead."""
+        """Training loss: sum over embodiments of weighted per-slot action losses plus weighted dreaming losses
+        (Eq. 16); ``reduction="none"`` gives per-sample losses instead. Logs the unweighted sums."""
         if self.config.dreaming and batch[layout.STATE_KEY].ndim != 3:
             raise ValueError(
                 f"{self.name} with dreaming needs observations at the dream offsets: train through lerobot-train "
@@ -632,6 +632,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
         per_sample = hidden.new_zeros(batch_size)
         action_total = hidden.new_zeros(())
         dream_total = hidden.new_zeros(())
+        weighted_dream = hidden.new_zeros(())
         for name, rows in groups:
             group_hidden = self._take(hidden, rows)
             group_sample = group_hidden.new_zeros(group_hidden.shape[0])
@@ -641,10 +642,13 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 group_sample = group_sample + weight * losses * ok
             if self.config.dreaming and self.embodiment_modules[name].dream_expert is not None:
                 losses, ok = self._dream_loss(name, group_hidden, batch, rows)
-                dream_total = dream_total + _masked_mean(losses, ok)
-                group_sample = group_sample + self.config.dream_loss_weight * losses * ok
+                weight = self.config.dream_loss_weights.get(name, self.config.dream_loss_weight)
+                dream = _masked_mean(losses, ok)
+                dream_total = dream_total + dream
+                weighted_dream = weighted_dream + weight * dream
+                group_sample = group_sample + weight * losses * ok
             per_sample = group_sample if rows is None else per_sample.index_copy(0, rows, group_sample)
-        loss = action_total + self.config.dream_loss_weight * dream_total
+        loss = action_total + weighted_dream
         info = {"action_loss": action_total.item()}
         if self.config.dreaming:
             info["dream_loss"] = dream_total.item()

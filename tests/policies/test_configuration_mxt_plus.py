@@ -44,6 +44,7 @@ def test_dreaming_loads_future_observations_and_mxt_does_not():
         ("mxt_plus", {"dream_sources": ["wrist_camera"]}, "dream_sources"),
         ("mxt_plus", {"dream_target": "pixels"}, "dream_target"),
         ("mxt_plus", {"ema_decay": 1.0}, "ema_decay"),
+        ("mxt_plus", {"dream_loss_weights": {"spot": 1.0}}, "dream_loss_weights"),
         ("mxt_plus", {"preset": "huge"}, "unknown preset"),
         ("mxt_plus", {"image_backbone": "vit"}, "image_backbone"),
         ("mxt_plus", {"missing_modality": "zeros"}, "missing_modality"),

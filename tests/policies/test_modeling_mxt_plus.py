@@ -373,3 +373,17 @@ def test_a_merged_dataset_gives_each_embodiment_its_own_statistics(tmp_path):
     batch = next(b for b in training_batches(policy, merged, 12, "local/merged") if _ids(b).unique().numel() == 2)
     loss, info = policy.forward(batch)
     assert torch.isfinite(loss) and info["dream_loss"] > 0
+
+
+def test_loss_weights_per_action_slot_and_per_embodiment_dreaming(two_embodiment_dataset):
+    policy = build_policy(two_embodiment_dataset).train()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    loss, info = policy.forward(batch)
+    assert loss.item() == pytest.approx(info["action_loss"] + 0.5 * info["dream_loss"], rel=1e-5)
+    policy.config.dream_loss_weights = {"g1": 0.0, "xarm7": 0.0}
+    loss, info = policy.forward(batch)
+    assert loss.item() == pytest.approx(info["action_loss"], rel=1e-6) and info["dream_loss"] > 0
+    policy.config.action_loss_weights = {"right_ee_pose": 0.0, "xarm7.right_ee_keypoints": 0.0}
+    weighted = policy.forward(batch)[1]["action_loss"]
+    policy.config.action_loss_weights = {"right_ee_pose": 0.0, "right_ee_keypoints": 0.0}
+    assert policy.forward(batch)[1]["action_loss"] < weighted  # g1's right keypoints now weigh 0 too
