@@ -133,11 +133,12 @@ def test_finetune_with_policy_path_on_a_new_embodiment(pretrained, z1_xarm7_data
 
 
 @pytest.mark.xdist_group("lerobot_cli")
-def test_lerobot_eval_runs_the_policy_in_the_egox_env(pretrained, tmp_path):
+@pytest.mark.parametrize("policy_type", ["mxt_plus", "mxt"])
+def test_lerobot_eval_runs_the_policy_in_the_egox_env(pretrained, tmp_path, policy_type):
     out = tmp_path / "eval"
     cmd = [
         str(BIN / "lerobot-eval"),
-        f"--policy.path={pretrained['mxt_plus'][0]}",
+        f"--policy.path={pretrained[policy_type][0]}",
         "--policy.device=cpu",
         "--env.type=egox",
         "--env.embodiment=xarm7",
