@@ -23,16 +23,18 @@ class LeRobotSource:
 
             self.meta.episodes = load_episodes(self.root)
         self.tasks = {int(row.task_index): str(task) for task, row in self.meta.tasks.iterrows()}
-        self._table: tuple[Path, object] | None = None
+        self._table: tuple[tuple[Path, list[str]], object] | None = None
 
     def columns(self, episode: int, keys: list[str]) -> dict[str, np.ndarray]:
-        """The episode's rows of ``keys`` (plus ``task_index``), read from its parquet file (one file cached)."""
+        """The episode's rows of ``keys`` (plus ``task_index``), read from its parquet file (the last file read is
+        kept, with only the needed columns)."""
         import pyarrow.compute as pc
         import pyarrow.parquet as pq
 
         path = self.root / self.meta.get_data_file_path(episode)
-        if self._table is None or self._table[0] != path:
-            self._table = (path, pq.read_table(path, memory_map=True))
+        columns = sorted({*keys, "task_index", "episode_index", "frame_index"})
+        if self._table is None or self._table[0] != (path, columns):
+            self._table = ((path, columns), pq.read_table(path, columns=columns, memory_map=True))
         table = self._table[1]
         rows = table.filter(pc.equal(table["episode_index"], episode)).sort_by("frame_index")
         return {key: rows[key].to_numpy(zero_copy_only=False) for key in [*keys, "task_index"]}
