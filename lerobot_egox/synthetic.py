@@ -74,6 +74,18 @@ def _trajectory(spec: EmbodimentSpec, frames: int, rng: np.random.Generator) -> 
     return values
 
 
+def _lost_frames(rng: np.random.Generator, frames: int, fraction: float) -> np.ndarray:
+    """A boolean (frames,) array with runs of lost frames covering about ``fraction`` of them."""
+    lost = np.zeros(frames, dtype=bool)
+    if fraction <= 0:
+        return lost
+    run = max(1, frames // 8)
+    while lost.mean() < fraction:
+        start = int(rng.integers(0, frames))
+        lost[start : start + run] = True
+    return lost
+
+
 def _render(values: dict[str, np.ndarray], t: int, spec: EmbodimentSpec, image_size: tuple[int, int]) -> np.ndarray:
     """A top-left-origin RGB image with a square at each end effector's pinhole projection from F_u."""
     height, width = image_size
@@ -100,8 +112,13 @@ def write_synthetic_dataset(
     image_size: tuple[int, int] = (32, 32),
     seed: int = 0,
     repo_id: str | None = None,
+    dropout: float = 0.0,
 ) -> Path:
-    """Write ``episodes`` episodes of ``frames`` frames per embodiment and return the dataset root."""
+    """Write ``episodes`` episodes of ``frames`` frames per embodiment and return the dataset root.
+
+    With ``dropout`` > 0 each end effector is lost (its pose and keypoints marked invalid in state and action) in
+    runs of frames covering about that fraction of the episode, as when a tracked hand leaves the view.
+    """
     rng = np.random.default_rng(seed)
     with EgoXDatasetWriter(
         root, repo_id=repo_id, image_size=image_size, source="synthetic", settings={"seed": seed}
@@ -111,9 +128,16 @@ def write_synthetic_dataset(
             action_slots = spec.slot_sizes(layout.ACTION_KEY)
             for _ in range(episodes):
                 values = _trajectory(spec, frames + 1, rng)
+                lost = {side: _lost_frames(rng, frames + 1, dropout) for side in spec.sides}
                 for t in range(frames):
                     state = {slot: value[t] for slot, value in values.items()}
                     action = {slot: values[slot][t + 1] for slot in action_slots}
+                    for side, frames_lost in lost.items():
+                        for slot in (f"{side}_ee_pose", f"{side}_ee_keypoints"):
+                            if frames_lost[t] and slot in state:
+                                state[slot] = None
+                            if frames_lost[t + 1] and slot in action:
+                                action[slot] = None
                     writer.add_frame(
                         embodiment=name,
                         image=_render(values, t, spec, image_size),

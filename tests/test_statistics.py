@@ -7,6 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from lerobot_egox import layout
+from lerobot_egox.embodiments import get_embodiment
 from lerobot_egox.statistics import embodiments_in_stats, valid_stats
 from lerobot_egox.synthetic import write_synthetic_dataset
 
@@ -14,7 +15,12 @@ from lerobot_egox.synthetic import write_synthetic_dataset
 def frames_of(root):
     tables = [pq.read_table(p) for p in sorted((root / "data").glob("chunk-*/file-*.parquet"))]
     out = {}
-    for key, size in ((layout.STATE_KEY, layout.STATE.size), (layout.STATE_MASK_KEY, layout.STATE.size)):
+    for key, size in (
+        (layout.STATE_KEY, layout.STATE.size),
+        (layout.STATE_MASK_KEY, layout.STATE.size),
+        (layout.ACTION_KEY, layout.ACTION.size),
+        (layout.ACTION_MASK_KEY, layout.ACTION.size),
+    ):
         out[key] = np.concatenate(
             [t.column(key).combine_chunks().flatten().to_numpy().reshape(-1, size) for t in tables]
         )
@@ -36,19 +42,24 @@ def load_stats(root):
     return lerobot_load_stats(root)
 
 
+def assert_valid_stats_match_frames(root, embodiments):
+    """The stored per-embodiment statistics equal valid-only statistics computed from the raw frames."""
+    stats, data = load_stats(root), frames_of(root)
+    assert embodiments_in_stats(stats) == sorted(embodiments)
+    for name in embodiments:
+        rows = data["id"] == get_embodiment(name).id
+        for key, mask_key in ((layout.STATE_KEY, layout.STATE_MASK_KEY), (layout.ACTION_KEY, layout.ACTION_MASK_KEY)):
+            mean, std, count = numpy_valid_stats(data[key][rows], data[mask_key][rows])
+            got = valid_stats(stats, key, name)
+            valid = count > 0
+            assert np.allclose(got["mean"][valid], mean[valid], atol=1e-4)
+            assert np.allclose(got["std"][valid], np.maximum(std[valid], 1e-6), atol=1e-4)
+            assert np.array_equal(got["valid_count"], count)
+            assert np.all(got["mean"][~valid] == 0) and np.all(got["std"][~valid] == 1)
+
+
 def test_valid_stats_match_numpy_over_valid_entries(two_embodiment_dataset):
-    stats = load_stats(two_embodiment_dataset)
-    assert embodiments_in_stats(stats) == ["g1", "xarm7"]
-    data = frames_of(two_embodiment_dataset)
-    for name, emb_id in (("xarm7", 3), ("g1", 1)):
-        rows = data["id"] == emb_id
-        mean, std, count = numpy_valid_stats(data[layout.STATE_KEY][rows], data[layout.STATE_MASK_KEY][rows])
-        got = valid_stats(stats, layout.STATE_KEY, name)
-        valid = count > 0
-        assert np.allclose(got["mean"][valid], mean[valid], atol=1e-4)
-        assert np.allclose(got["std"][valid], np.maximum(std[valid], 1e-6), atol=1e-4)
-        assert np.array_equal(got["valid_count"], count)
-        assert np.all(got["mean"][~valid] == 0) and np.all(got["std"][~valid] == 1)
+    assert_valid_stats_match_frames(two_embodiment_dataset, ["xarm7", "g1"])
 
 
 def test_missing_embodiment_statistics_say_what_to_do(two_embodiment_dataset):
@@ -58,18 +69,14 @@ def test_missing_embodiment_statistics_say_what_to_do(two_embodiment_dataset):
 
 @pytest.mark.xdist_group("lerobot_cli")
 def test_statistics_survive_lerobot_merge_exactly(tmp_path):
-    """Merge three datasets (two share an embodiment) with the stock CLI and compare against the raw frames."""
+    """Merge three datasets (two share an embodiment, one has hands dropping out) with the stock CLI."""
     roots = [
-        write_synthetic_dataset(
-            tmp_path / "a", embodiments=("xarm7",), episodes=1, frames=20, image_size=(32, 32), seed=3
-        ),
-        write_synthetic_dataset(
-            tmp_path / "b", embodiments=("human",), episodes=1, frames=25, image_size=(32, 32), seed=4
-        ),
-        write_synthetic_dataset(
-            tmp_path / "c", embodiments=("xarm7",), episodes=2, frames=15, image_size=(32, 32), seed=5
-        ),
+        write_synthetic_dataset(tmp_path / "a", embodiments=("human",), episodes=1, frames=20, seed=3, dropout=0.3),
+        write_synthetic_dataset(tmp_path / "b", embodiments=("xarm7",), episodes=1, frames=25, seed=4),
+        write_synthetic_dataset(tmp_path / "c", embodiments=("human",), episodes=2, frames=15, seed=5, dropout=0.1),
     ]
+    data = frames_of(roots[0])
+    assert 0 < data[layout.STATE_MASK_KEY][:, layout.STATE.offsets["left_ee_pose"]].mean() < 1
     merged = tmp_path / "merged"
     cmd = [
         sys.executable.replace("python", "lerobot-edit-dataset"),
@@ -80,14 +87,5 @@ def test_statistics_survive_lerobot_merge_exactly(tmp_path):
         f"--operation.roots=['{roots[0]}', '{roots[1]}', '{roots[2]}']",
     ]
     subprocess.run(cmd, check=True, capture_output=True)
-    stats = load_stats(merged)
-    data = frames_of(merged)
-    assert embodiments_in_stats(stats) == ["human", "xarm7"]
-    for name, emb_id in (("xarm7", 3), ("human", 0)):
-        rows = data["id"] == emb_id
-        mean, std, count = numpy_valid_stats(data[layout.STATE_KEY][rows], data[layout.STATE_MASK_KEY][rows])
-        got = valid_stats(stats, layout.STATE_KEY, name)
-        valid = count > 0
-        assert np.allclose(got["mean"][valid], mean[valid], atol=1e-4)
-        assert np.allclose(got["std"][valid], np.maximum(std[valid], 1e-6), atol=1e-4)
+    assert_valid_stats_match_frames(merged, ["human", "xarm7"])
     assert json.loads((merged / "meta" / "info.json").read_text())["total_episodes"] == 4
