@@ -35,6 +35,9 @@ def test_lerobot_dataset_viz_reads_egox_datasets(two_embodiment_dataset: Path, t
     from lerobot.scripts.lerobot_dataset_viz import visualize_dataset
 
     dataset = LeRobotDataset("local/xarm7_g1", root=two_embodiment_dataset, episodes=[1])
+    import rerun as rr
+
     rrd = visualize_dataset(dataset, 1, save=True, output_dir=tmp_path, num_workers=0)
+    rr.disconnect()  # close LeRobot's global recording so the file is complete
     # LeRobot logs the camera under its key, ``action`` and ``observation.state`` (as ``state``).
     assert {f"/{layout.IMAGE_KEY}", f"/{layout.ACTION_KEY}", "/state"} <= _entities(Path(rrd))
