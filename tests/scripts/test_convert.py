@@ -66,3 +66,15 @@ def test_lerobot_subcommand(tmp_path: Path):
 def test_missing_source_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture):
     assert main(["hand_tracking", "--src", str(tmp_path / "nope"), "--root", str(tmp_path / "out")]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_converted_human_data_merges_with_robot_data(two_embodiment_dataset: Path, tmp_path: Path):
+    from lerobot_egox.merging import merge_datasets
+
+    write_egodex_episode(tmp_path / "src" / "cup", 0)
+    args = ["egodex", "--src", str(tmp_path / "src"), "--root", str(tmp_path / "human"), "--image_size", *SIZE]
+    assert main([*args, "--no_progress"]) == 0
+    merged = merge_datasets([tmp_path / "human", two_embodiment_dataset], tmp_path / "merged")
+    assert validate_dataset(merged) == []
+    meta = json.loads((merged / layout.EGOX_META_FILE).read_text())
+    assert set(meta["embodiments"]) == {"human", "xarm7", "g1"}
