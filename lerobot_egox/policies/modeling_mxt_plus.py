@@ -35,6 +35,7 @@ from torch import Tensor, nn
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import EmbodimentSpec, embodiment_by_id, get_embodiment
+from lerobot_egox.policies.action_masks import ChunkActionMasks
 from lerobot_egox.policies.configuration_mxt_plus import (
     DREAM_IMAGE_SOURCE,
     DREAM_STATE_SOURCES,
@@ -46,6 +47,7 @@ from lerobot_egox.statistics import embodiments_in_stats, valid_stats
 IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
 STATE_PAD_KEY = f"{layout.STATE_KEY}_is_pad"
 ACTION_PAD_KEY = f"{layout.ACTION_KEY}_is_pad"
+INDEX_KEY = "index"
 
 
 class SmallCNN(nn.Module):
@@ -333,6 +335,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
         config.embodiments = names
         if config.dreaming and dataset_meta is not None:
             self._check_offsets(dataset_meta)
+        # The training dataset's per-frame action masks (not saved): masks the loss at every chunk step.
+        self.chunk_action_masks = ChunkActionMasks.from_dataset(dataset_meta.root) if dataset_meta is not None else None
         self.specs = {name: get_embodiment(name) for name in names}
         self.embodiment_modules = nn.ModuleDict({name: EmbodimentModules(self.specs[name], config) for name in names})
         self.n_tokens_per_slot = config.n_state_tokens
@@ -552,15 +556,15 @@ class MXTPlusPolicy(PreTrainedPolicy):
         weights = self.config.action_loss_weights
         return float(weights.get(f"{name}.{slot}", weights.get(slot, 1.0)))
 
-    def _action_losses(self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None) -> dict:
-        """Per action slot: per-sample masked L1 on normalised actions (mean over valid dims and unpadded steps)
-        and which samples have any valid target."""
+    def _action_losses(
+        self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None, valid: Tensor
+    ) -> dict:
+        """Per action slot: per-sample masked L1 on normalised actions (mean over the valid dims of the unpadded
+        steps, ``valid`` from :meth:`_target_valid`) and which samples have any valid target."""
         norm = self.embodiment_modules[name].normalizer
         pred = self._predict(name, hidden)
         target = (self._take(batch[layout.ACTION_KEY], rows) - norm.action_mean) / norm.action_std
-        step_ok = ~self._take(batch[ACTION_PAD_KEY], rows)
-        dim_ok = self._take(_current(batch[layout.ACTION_MASK_KEY], 1), rows) > 0
-        weight = (step_ok.unsqueeze(-1) & dim_ok.unsqueeze(1)).to(pred.dtype)
+        weight = self._take(valid, rows).to(pred.dtype)
         err = (pred - target).abs() * weight
         out = {}
         for slot in self.embodiment_modules[name].action_slots:
@@ -568,6 +572,31 @@ class MXTPlusPolicy(PreTrainedPolicy):
             total = weight[..., sl].sum((1, 2))
             out[slot] = (err[..., sl].sum((1, 2)) / total.clamp_min(1.0), total > 0)
         return out
+
+    def _target_valid(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, chunk, 57) bool validity of the action targets: the action mask of frame ``index + s`` at chunk step
+        ``s`` (gathered from the training dataset's masks), False at padded steps.
+
+        Without the dataset's masks (a policy built without ``dataset_meta``, as in inference) the current frame's
+        ``observation.action_mask`` stands for every chunk step, which trains masked future targets toward the
+        stored 0 when the mask changes within the chunk; ``lerobot-train`` always builds the policy with them.
+        """
+        step_ok = ~batch[ACTION_PAD_KEY]
+        current = _current(batch[layout.ACTION_MASK_KEY], 1) > 0
+        if self.chunk_action_masks is None:
+            return step_ok.unsqueeze(-1) & current.unsqueeze(1)
+        if INDEX_KEY not in batch:
+            raise ValueError(
+                f"{self.name} was built with a dataset and masks the action loss per chunk step from its frames' "
+                f"action masks, which needs the batch's global frame '{INDEX_KEY}' (LeRobot's training batches have it)"
+            )
+        valid = self.chunk_action_masks.gather(batch[INDEX_KEY], self.config.chunk_size, ~step_ok)
+        if not torch.equal(valid[:, 0], current):
+            raise ValueError(
+                f"the batch's {layout.ACTION_MASK_KEY} differs from the training dataset's at the batch's "
+                f"'{INDEX_KEY}': the batch is not from the dataset this policy was built with"
+            )
+        return valid
 
     def _dream_targets(self, name: str, batch: dict[str, Tensor], rows: Tensor | None) -> Tensor:
         """Targets at every offset: EMA-teacher latents (n, K, d) or normalised future joint states (n, K, D)."""
@@ -628,6 +657,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 "(which loads them from observation_delta_indices) or pass (B, 1 + len(dream_offsets), ...) inputs"
             )
         hidden, groups = self._encode_batch(batch)
+        target_valid = self._target_valid(batch)
         batch_size = hidden.shape[0]
         per_sample = hidden.new_zeros(batch_size)
         action_total = hidden.new_zeros(())
@@ -636,7 +666,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
         for name, rows in groups:
             group_hidden = self._take(hidden, rows)
             group_sample = group_hidden.new_zeros(group_hidden.shape[0])
-            for slot, (losses, ok) in self._action_losses(name, group_hidden, batch, rows).items():
+            for slot, (losses, ok) in self._action_losses(name, group_hidden, batch, rows, target_valid).items():
                 weight = self._loss_weight(name, slot)
                 action_total = action_total + weight * _masked_mean(losses, ok)
                 group_sample = group_sample + weight * losses * ok

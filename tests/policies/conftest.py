@@ -23,3 +23,46 @@ def human_z1_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     root = tmp_path_factory.mktemp("datasets") / "human_z1"
     return write_synthetic_dataset(root, embodiments=("human", "z1"), episodes=1, frames=24, seed=3)
+
+
+HUMAN_FRAMES = 24
+# Frames of each episode whose right-hand action is invalid (the hand leaves the view mid-episode).
+RIGHT_HAND_LOST = range(9, 15)
+SIDES = ("left", "right")
+
+
+@pytest.fixture(scope="session")
+def hand_leaves_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Human episodes whose right-hand action mask changes mid-episode (``action_valid`` False on some frames), so
+    a 30-step chunk starting before those frames has masked future targets the current frame's mask calls valid."""
+    import numpy as np
+
+    from lerobot_egox.dataset_writer import EgoXDatasetWriter
+
+    root = tmp_path_factory.mktemp("datasets") / "hand_leaves"
+    rng = np.random.default_rng(11)
+    identity6d = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    with EgoXDatasetWriter(root, repo_id="local/hand_leaves", image_size=(32, 32), source="test") as writer:
+        for _ in range(2):
+            xyz = np.cumsum(rng.normal(0.0, 0.01, (HUMAN_FRAMES + 1, 2, 3)), axis=0) + np.array([0.4, 0.0, -0.2])
+            keypoints = rng.normal(0.0, 0.05, (HUMAN_FRAMES + 1, 2, 15))
+            slots = [
+                {
+                    "body_pose": np.concatenate([np.zeros(3), identity6d]),
+                    **{f"{side}_ee_pose": np.concatenate([xyz[t, i], identity6d]) for i, side in enumerate(SIDES)},
+                    **{f"{side}_ee_keypoints": keypoints[t, i] for i, side in enumerate(SIDES)},
+                }
+                for t in range(HUMAN_FRAMES + 1)
+            ]
+            for t in range(HUMAN_FRAMES):
+                lost = t in RIGHT_HAND_LOST
+                writer.add_frame(
+                    embodiment="human",
+                    image=rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+                    task="reach",
+                    state=slots[t],
+                    action=slots[t + 1],
+                    action_valid={"right_ee_pose": not lost, "right_ee_keypoints": not lost},
+                )
+            writer.save_episode()
+    return root

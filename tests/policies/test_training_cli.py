@@ -153,3 +153,20 @@ def test_lerobot_eval_runs_the_policy_in_the_egox_env(pretrained, tmp_path, poli
     assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
     info = json.loads((out / "eval_info.json").read_text())
     assert len(info["per_task"][0]["metrics"]["successes"]) == 1
+
+
+@pytest.mark.xdist_group("lerobot_cli")
+def test_lerobot_train_masks_the_loss_per_chunk_step_on_an_episode_subset(hand_leaves_dataset, tmp_path):
+    """Human data whose action mask changes mid-episode, one episode of two (global frame index 24 onwards): the
+    policy gathers each chunk step's mask by the batch's global index and checks it against the loaded frame's."""
+    log = lerobot_train(
+        tmp_path / "human",
+        hand_leaves_dataset,
+        "local/hand_leaves",
+        "--policy.type=mxt_plus",
+        "--dataset.episodes=[1]",
+        "--policy.dream_offsets=[4,8]",
+    )
+    lines = step_lines(log)
+    assert len(lines) == 3, log[-3000:]
+    assert all(np.isfinite(metric(line, "action_loss")) and metric(line, "dream_loss") > 0 for line in lines)
