@@ -9,6 +9,7 @@ Prints a table and optionally writes JSON.
 
     .venv/bin/python benchmarks/bench_policies.py                      # small preset, 96x96, batch 8
     .venv/bin/python benchmarks/bench_policies.py --preset paper --policies mxt_plus,mxt
+    .venv/bin/python benchmarks/bench_policies.py --compare-action-masks   # per-chunk-step vs current-frame mask
 """
 
 from __future__ import annotations
@@ -48,7 +49,9 @@ def _policy_config(policy_type: str, preset: str):
 class _Bench:
     """One policy built as lerobot-train builds it, its optimizer, preloaded batches and timed steps."""
 
-    def __init__(self, policy_type: str, root: Path, args: argparse.Namespace) -> None:
+    def __init__(
+        self, policy_type: str, root: Path, args: argparse.Namespace, current_frame_mask: bool = False
+    ) -> None:
         import torch
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
         from lerobot.datasets.factory import resolve_delta_timestamps
@@ -60,8 +63,11 @@ class _Bench:
 
         torch.manual_seed(0)
         self.policy_type = policy_type
+        self.key = policy_type + ("/current_frame_mask" if current_frame_mask else "")
         meta = LeRobotDatasetMetadata(REPO_ID, root=root)
         self.policy = make_policy(_policy_config(policy_type, args.preset), ds_meta=meta)
+        if current_frame_mask:  # the loss masked with the current frame's action mask at every chunk step
+            self.policy.chunk_action_masks = None
         pre, _ = make_pre_post_processors(self.policy.config, dataset_stats=meta.stats)
         dataset = LeRobotDataset(
             REPO_ID, root=root, delta_timestamps=resolve_delta_timestamps(self.policy.config, meta), return_uint8=True
@@ -141,6 +147,8 @@ def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -
     """Training step and inference times of all policies in one process, alternating, so that load from other
     processes on the machine hits every policy alike. ACT does one step per round, MXT+/MXT ``--round`` steps."""
     benches = [_Bench(t, root, args) for t in policy_types]
+    if args.compare_action_masks:
+        benches += [_Bench(t, root, args, current_frame_mask=True) for t in policy_types if t != "act"]
     for bench in benches:
         for _ in range(args.warmup):
             bench.train_step(timed=False)
@@ -153,7 +161,7 @@ def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -
     out = {}
     for bench in benches:
         step_s = statistics.median(bench.step_times)
-        out[bench.policy_type] = {
+        out[bench.key] = {
             "steps_timed": len(bench.step_times),
             "step_ms": 1000 * step_s,
             "train_samples_per_s": args.batch_size / step_s,
@@ -218,6 +226,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--embodiments", default="xarm7,g1")
     parser.add_argument("--episodes", type=int, default=3, help="per embodiment")
     parser.add_argument("--frames", type=int, default=80)
+    parser.add_argument(
+        "--compare-action-masks",
+        action="store_true",
+        help="also time MXT+/MXT steps masking the loss with the current frame's action mask only",
+    )
     parser.add_argument("--root", type=Path, help="an existing dataset written for this benchmark (else a temp one)")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -240,6 +253,8 @@ def main(argv: list[str] | None = None) -> None:
         timings = _run_worker(root, forwarded, "--interleave", args.policies)
     for result in results:
         result.update(timings[result["policy"]])
+        if f"{result['policy']}/current_frame_mask" in timings:
+            result["current_frame_mask_step_ms"] = timings[f"{result['policy']}/current_frame_mask"]["step_ms"]
         per_sample_s = 1 / result["train_samples_per_s"] + 1 / result["load_samples_per_s"]
         result["train_with_loading_samples_per_s"] = 1 / per_sample_s  # loading not overlapped (num_workers 0)
     _report(results, args)
@@ -280,6 +295,13 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
             f"MXT+ vs MXT inference latency per chunk: {100 * lat:+.0f}% "
             f"(p10-p90 ms: MXT+ {fmt(by['mxt_plus'])}, MXT {fmt(by['mxt'])})"
         )
+    for r in results:
+        if "current_frame_mask_step_ms" in r:
+            print(
+                f"{r['policy']} step with per-chunk-step action masks {r['step_ms']:.1f} ms, with the current frame's "
+                f"mask only {r['current_frame_mask_step_ms']:.1f} ms "
+                f"({100 * (r['step_ms'] / r['current_frame_mask_step_ms'] - 1):+.0f}%)"
+            )
     if args.json:
         settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
         args.json.write_text(json.dumps({"settings": settings, "results": results}, indent=2))

@@ -28,7 +28,11 @@ def read_action_masks(root: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
     files = sorted((Path(root) / "data").glob("*/*.parquet"))
     if not files:
-        raise FileNotFoundError(f"no parquet files under {Path(root) / 'data'} to read {layout.ACTION_MASK_KEY} from")
+        raise FileNotFoundError(
+            f"no parquet files under {Path(root) / 'data'}: the action loss is masked per chunk step with every "
+            f"frame's {layout.ACTION_MASK_KEY}, read from the dataset's local files; train on a local or downloaded "
+            "dataset (not --dataset.streaming=true)"
+        )
     indices, episodes, masks = [], [], []
     for path in files:
         table = pq.read_table(path, columns=["index", "episode_index", layout.ACTION_MASK_KEY])
