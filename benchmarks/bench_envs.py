@@ -20,9 +20,9 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, TASK_NAMES, VARIANTS  # noqa: E402
+from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, TASK_NAMES, VARIANTS
 
 
 def expert_episode(args: tuple[str, str, str, int]) -> tuple[bool, float, int]:
@@ -35,8 +35,9 @@ def expert_episode(args: tuple[str, str, str, int]) -> tuple[bool, float, int]:
     env.reset(seed=seed)
     expert = make_expert(env, np.random.default_rng(seed))
     info, steps = {}, 0
-    for steps in range(1, DEFAULT_EPISODE_STEPS[task] + 1):
+    while steps < DEFAULT_EPISODE_STEPS[task]:
         _, _, terminated, _, info = env.step(expert.act())
+        steps += 1
         if terminated:
             break
     return bool(info["is_success"]), float(info["score"]), steps

@@ -9,7 +9,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_egox import layout
-from lerobot_egox.envs.registration import EMBODIMENT_NAMES, TASK_NAMES, VARIANTS, gym_id
+from lerobot_egox.envs.registration import EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS, gym_id
 
 
 @EnvConfig.register_subclass("egox")
@@ -49,6 +49,9 @@ class EgoXEnvConfig(EnvConfig):
         ):
             if value not in known:
                 raise ValueError(f"env.{what}={value!r} is not one of {list(known)}")
+        if self.task not in SIMULATED[self.embodiment]:
+            simulated = list(SIMULATED[self.embodiment])
+            raise ValueError(f"env.task={self.task!r} is not simulated for {self.embodiment}; it has {simulated}")
         if self.fps != layout.FPS:
             raise ValueError(f"env.fps must be the EgoX fps {layout.FPS}, got {self.fps}")
         height, width = (int(v) for v in self.image_size)

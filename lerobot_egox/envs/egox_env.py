@@ -45,7 +45,7 @@ class EgoXEnv(gym.Env):
         self.obs_type = obs_type
         self.robot = build_robot(embodiment)
         self.spec_embodiment = self.robot.spec
-        self.task_obj = make_task(task, variant)
+        self.task_obj = make_task(task, variant, self.robot.tool_body)
         self.task = task
         self.variant = variant
         self.render_mode = render_mode

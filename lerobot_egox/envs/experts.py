@@ -211,8 +211,12 @@ class ScoopExpert(Expert):
         self._phase = "grasp"
 
     def _scoop(self) -> np.ndarray:
-        body = self.env.data.body("obj_scoop")
+        body = self.env.data.body(self.env.task_obj.scoop_body)
         return geometry.se3(body.xmat.reshape(3, 3), body.xpos)
+
+    def _measure_grasp(self) -> None:
+        """The scoop-to-hand transform, measured from the current states."""
+        self._scoop_from_palm = geometry.se3_inverse(self._scoop()) @ self.env.world_from_site(self.ee.ee_site)
 
     def _move_scoop(self, pos, pitch: float, speed: float = SPEED) -> None:
         """Queue the hand pose that puts the scoop frame at ``pos`` with the dish pitched ``pitch`` (front down)."""
@@ -236,18 +240,21 @@ class ScoopExpert(Expert):
             self._phase = "grasped"
             return True
         if self._phase == "grasped":
-            palm = self.env.world_from_site(self.ee.ee_site)
-            self._scoop_from_palm = geometry.se3_inverse(self._scoop()) @ palm
+            self._measure_grasp()
             self._lanes = list(self.rng.permutation([-0.03, 0.03]))
             self._phase = "scoop"
+        rest = task.rest_pose(model, data)
         if self._phase == "scoop":
             self._scoop_pass(self._lanes.pop(0))
             if not self._lanes:
                 self._phase = "return"
             return True
         if self._phase == "return":
-            rest = task.rest_pose(model, data)
             self._move_scoop(rest + UP * 0.06, 0.0, speed=0.25)
+            self._phase = "lower"
+            return True
+        if self._phase == "lower":
+            self._measure_grasp()  # the scoop may have shifted in the hand while pouring
             self._move_scoop(rest + UP * 0.005, 0.0, speed=0.1)
             self._phase = "release"
             return True
@@ -285,9 +292,24 @@ class ScoopExpert(Expert):
         self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2)
 
 
-EXPERTS = {"sort": SortExpert, "scoop": ScoopExpert}
+class ToolScoopExpert(ScoopExpert):
+    """Scoop with a robot whose tool is the scoop (Z1): the same passes, no grasp, and the tool is set down on
+    the ledge at the end (and held there)."""
+
+    def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str = "right") -> None:
+        super().__init__(env, rng, side)
+        self._phase = "grasped"
+
+    def plan(self) -> bool:
+        if self._phase == "release":
+            self.grip(0.0, steps=30)  # the tool has no grip: this holds the pose on the ledge
+            self._phase = "done"
+            return True
+        return super().plan()
 
 
 def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
-    """The scripted expert for an env's task (after ``env.reset``)."""
-    return EXPERTS[env.task](env, rng)
+    """The scripted expert for an env's task and embodiment (after ``env.reset``)."""
+    if env.task == "scoop":
+        return (ToolScoopExpert if env.robot.tool_body else ScoopExpert)(env, rng)
+    return SortExpert(env, rng)

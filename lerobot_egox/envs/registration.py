@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-EMBODIMENT_NAMES: tuple[str, ...] = ("xarm7",)
 TASK_NAMES: tuple[str, ...] = ("sort", "scoop")
+# Simulated embodiments and the tasks each one has.
+SIMULATED: dict[str, tuple[str, ...]] = {"xarm7": ("sort", "scoop"), "z1": ("scoop",)}
+EMBODIMENT_NAMES: tuple[str, ...] = tuple(SIMULATED)
 VARIANTS: tuple[str, ...] = ("id", "ood")
 DEFAULT_EPISODE_STEPS = {"sort": 400, "scoop": 450}  # at layout.FPS (15 Hz): about 27 s and 30 s
 ENTRY_POINT = "lerobot_egox.envs.egox_env:EgoXEnv"
@@ -18,8 +20,8 @@ def gym_id(embodiment: str, task: str, variant: str) -> str:
 
 def register_all() -> None:
     """Register every (embodiment, task, variant) with Gymnasium; idempotent."""
-    for embodiment in EMBODIMENT_NAMES:
-        for task in TASK_NAMES:
+    for embodiment, tasks in SIMULATED.items():
+        for task in tasks:
             for variant in VARIANTS:
                 env_id = gym_id(embodiment, task, variant)
                 if env_id not in gym.registry:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lerobot_egox.embodiments import EmbodimentSpec
+from lerobot_egox.geometry import quat_from_matrix
 
 TABLE_HEIGHT = 0.75  # world z of the table top, metres
 
@@ -41,8 +42,8 @@ class RobotModel:
 
     ``worldbody`` is MJCF placed inside ``<worldbody>``; ``actuators`` inside ``<actuator>``; ``extra`` at the
     top level (contact exclusions, equalities). Every actuator is a position servo named after its joint.
-    ``home`` maps joint names to their initial angles. ``camera`` is the main (egocentric) camera and
-    ``camera_body`` the body carrying it.
+    ``home`` maps joint names to their initial angles. ``camera`` is the main (egocentric) camera. ``tool_body``
+    names a rigid tool body of the robot that a task uses in place of a free object (Z1's scoop), if any.
     """
 
     spec: EmbodimentSpec
@@ -51,9 +52,9 @@ class RobotModel:
     end_effectors: tuple[EndEffector, ...]
     home: dict[str, float]
     camera: str = "main"
-    camera_body: str = "camera_mount"
     extra: str = ""
     base_joints: tuple[str, ...] = ()
+    tool_body: str = ""
 
     def effector(self, side: str) -> EndEffector:
         for ee in self.end_effectors:
@@ -68,5 +69,17 @@ class RobotModel:
             out += [*ee.arm_joints, *ee.ee_joints]
         return tuple(out)
 
-    def home_vector(self, joints: tuple[str, ...]) -> np.ndarray:
-        return np.array([self.home.get(j, 0.0) for j in joints])
+
+def camera_mount_xml(pos: tuple[float, float, float], target: tuple[float, float, float], fovy: float = 70) -> str:
+    """A fixed camera mount at ``pos`` whose MuJoCo camera (looking along its -z) looks at ``target``."""
+    forward = np.asarray(target, dtype=float) - np.asarray(pos, dtype=float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    quat = quat_from_matrix(np.stack([right, up, -forward], axis=-1))
+    return (
+        f'<body name="camera_mount" pos="{pos[0]} {pos[1]} {pos[2]}">'
+        '<geom type="box" size="0.03 0.06 0.02" rgba="0.3 0.3 0.3 1" contype="0" conaffinity="0"/>'
+        f'<camera name="main" quat="{quat[0]:.6f} {quat[1]:.6f} {quat[2]:.6f} {quat[3]:.6f}" fovy="{fovy}"/></body>'
+    )

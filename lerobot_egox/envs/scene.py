@@ -11,8 +11,8 @@ from lerobot_egox.envs.robot import TABLE_HEIGHT, RobotModel
 
 SUBSTEPS = 30  # physics steps per control step
 TIMESTEP = 1.0 / (layout.FPS * SUBSTEPS)
-TABLE_CENTER = (0.45, 0.0)
-TABLE_HALF = (0.45, 0.6)
+TABLE_CENTER = (0.4, 0.0)
+TABLE_HALF = (0.55, 0.6)
 
 
 def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
@@ -51,7 +51,7 @@ def compiled_model(embodiment: str, task: str, variant: str) -> mujoco.MjModel:
     from lerobot_egox.envs.tasks import make_task
 
     robot = build_robot(embodiment)
-    task_obj = make_task(task, variant)
+    task_obj = make_task(task, variant, robot.tool_body)
     xml = model_xml(robot, task_obj.xml(), task_obj.lighting())
     try:
         return mujoco.MjModel.from_xml_string(xml)

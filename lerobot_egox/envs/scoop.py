@@ -1,12 +1,13 @@
 """Scoop: a scoop rests on the ledge of a litter box; collect litter from the box, dump it into the bin beside it,
 put the scoop back on the ledge.
 
-The scoop is a thin-floored dish (open at its front, +x) with a raised handle bar behind it. Litter particles are small
-spheres dropped at random in the box. Score: four credits averaged: scoop grasped (touched by the robot and lifted
-2 cm), particles collected (the most particles ever inside the lifted dish, as a fraction of the
-:data:`SUCCESS_FRACTION` target, capped at 1), particles in the bin (same normalisation) and scoop returned (resting
-upright on the ledge, released). Success: at least :data:`SUCCESS_FRACTION` of the particles in the bin and the
-scoop returned.
+The scoop is a thin-floored dish (open at its front, +x) with a raised handle bar behind it; for an embodiment
+whose tool is the scoop (Z1) the dish is the robot's tool and there is no free scoop. Litter particles are small
+spheres dropped at random in the box. Score: the credits averaged: scoop grasped (touched by the robot and lifted
+2 cm; not counted for a tool), particles collected (the most particles ever inside the lifted dish, as a fraction
+of the :data:`SUCCESS_FRACTION` target, capped at 1), particles in the bin (same normalisation) and scoop returned
+(resting upright on the ledge, released; a tool: held there). Success: at least :data:`SUCCESS_FRACTION` of the
+particles in the bin and the scoop returned.
 
 Variants. ``id``: 20-40 sand-coloured particles of radius 9 mm, the box at x 0.42 m, y -0.02 m (+-1 cm), the bin on
 its left. ``ood``: 40-60 darker, smaller particles (radius 8 mm), the box moved (x 0.38-0.46 m, y -0.06..0.02 m),
@@ -47,19 +48,27 @@ GRIP_HALF = (0.05, 0.013, 0.012)
 PARK = (-1.5, 1.0)
 
 
-def scoop_xml() -> str:
-    """The scoop body; its frame is at the dish floor's bottom centre, x toward the open front."""
+def dish_geoms(prefix: str) -> str:
+    """The dish (thin floor, back and side walls; open front) in a frame at the floor's bottom centre, x forward."""
     dx, dy, dz = DISH
     h = DISH_WALL / 2
     t = 0.0015
     metal = 'density="3000" rgba="0.3 0.55 0.8 1" condim="4" friction="0.6 0.01 0.001"'
+    return (
+        f'<geom name="{prefix}_floor" type="box" pos="0 0 {dz}" size="{dx} {dy} {dz}" {metal}/>'
+        f'<geom name="{prefix}_back" type="box" pos="{-dx - t} 0 {h}" size="{t} {dy + 2 * t} {h}" {metal}/>'
+        f'<geom name="{prefix}_left" type="box" pos="0 {dy + t} {h}" size="{dx} {t} {h}" {metal}/>'
+        f'<geom name="{prefix}_right" type="box" pos="0 {-dy - t} {h}" size="{dx} {t} {h}" {metal}/>'
+    )
+
+
+def scoop_xml() -> str:
+    """The free scoop body: the dish and a raised handle bar behind it; frame at the dish floor's bottom centre."""
+    dx = DISH[0]
+    t = 0.0015
     grip = 'density="150" rgba="0.9 0.45 0.2 1" condim="4" friction="1.2 0.02 0.002"'
     return (
-        f'<body name="obj_scoop" pos="{PARK[0]} {PARK[1]} 0.1"><freejoint/>'
-        f'<geom name="obj_scoop_floor" type="box" pos="0 0 {dz}" size="{dx} {dy} {dz}" {metal}/>'
-        f'<geom name="obj_scoop_back" type="box" pos="{-dx - t} 0 {h}" size="{t} {dy + 2 * t} {h}" {metal}/>'
-        f'<geom name="obj_scoop_left" type="box" pos="0 {dy + t} {h}" size="{dx} {t} {h}" {metal}/>'
-        f'<geom name="obj_scoop_right" type="box" pos="0 {-dy - t} {h}" size="{dx} {t} {h}" {metal}/>'
+        f'<body name="obj_scoop" pos="{PARK[0]} {PARK[1]} 0.1"><freejoint/>{dish_geoms("obj_scoop")}'
         f'<geom name="obj_scoop_post" type="box" pos="{-dx - t} 0 {(GRIP_Z + DISH_WALL) / 2}" '
         f'size="{t} 0.008 {(GRIP_Z - DISH_WALL) / 2 + 0.008}" {grip}/>'
         f'<geom name="obj_scoop_grip" type="box" pos="{GRIP_X} 0 {GRIP_Z}" '
@@ -84,14 +93,18 @@ class ScoopTask(Task):
 
     name = "scoop"
 
-    def __init__(self, variant: str) -> None:
+    def __init__(self, variant: str, tool_body: str = "") -> None:
         super().__init__(variant)
+        self.tool_body = tool_body
+        self.scoop_body = tool_body or "obj_scoop"
         self.particles: list[str] = []
         self._robot: np.ndarray | None = None
 
     def xml(self) -> str:
         r, rgba = PARTICLE_RADIUS[self.variant], PARTICLE_RGBA[self.variant]
-        parts = [litter_box_xml(), open_box_xml("fix_bin", BIN_INNER, BIN_HEIGHT, "0.25 0.25 0.3 1"), scoop_xml()]
+        parts = [litter_box_xml(), open_box_xml("fix_bin", BIN_INNER, BIN_HEIGHT, "0.25 0.25 0.3 1")]
+        if not self.tool_body:
+            parts.append(scoop_xml())
         for i in range(MAX_PARTICLES):
             parts.append(
                 f'<body name="obj_p{i}" pos="{PARK[0]} {PARK[1] + 0.03 * i} 0.2"><freejoint/>'
@@ -129,7 +142,8 @@ class ScoopTask(Task):
         bin_y = box[1] + BOX_INNER[1] + BOX_WALL + bin_gap + BIN_INNER[1] + 0.006
         data.mocap_pos[model.body("fix_bin").mocapid[0]] = (box[0], bin_y, TABLE_HEIGHT)
         rest = self.rest_pose(model, data)
-        set_free_pose(model, data, "obj_scoop", rest + np.array([0.0, 0.0, 1e-4]))
+        if not self.tool_body:
+            set_free_pose(model, data, "obj_scoop", rest + np.array([0.0, 0.0, 1e-4]))
         lo, hi = PARTICLE_RANGE[self.variant]
         n = int(rng.integers(lo, hi + 1))
         r = PARTICLE_RADIUS[self.variant]
@@ -149,7 +163,7 @@ class ScoopTask(Task):
 
     # ---- scoring -----------------------------------------------------------------------------------------
     def scoop_pose(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        body = data.body("obj_scoop")
+        body = data.body(self.scoop_body)
         return body.xpos.copy(), body.xmat.reshape(3, 3).copy()
 
     def in_dish(self, data: mujoco.MjData) -> np.ndarray:
@@ -170,31 +184,34 @@ class ScoopTask(Task):
         return (np.abs(rel[:, 0]) < BIN_INNER[0]) & (np.abs(rel[:, 1]) < BIN_INNER[1]) & (rel[:, 2] < BIN_HEIGHT)
 
     def returned(self, model: mujoco.MjModel, data: mujoco.MjData, touched: set[int]) -> bool:
-        """The scoop rests upright on the ledge and the robot has let go."""
+        """The scoop rests upright on the ledge and the robot has let go (a robot's own tool: is held there)."""
         pos, rot = self.scoop_pose(data)
         box = self.box_pos(model, data)
         ledge_y = box[1] - BOX_INNER[1] - BOX_WALL - LEDGE_WIDTH / 2
         on_ledge = abs(pos[1] - ledge_y) < LEDGE_WIDTH / 2 and abs(pos[0] - box[0]) < BOX_INNER[0] + BOX_WALL
         level = abs(pos[2] - (box[2] + BOX_HEIGHT)) < 0.01 and rot[2, 2] > 0.95
-        return bool(on_ledge and level and model.body("obj_scoop").id not in touched)
+        released = bool(self.tool_body) or model.body(self.scoop_body).id not in touched
+        return bool(on_ledge and level and released)
 
     def evaluate(self, model: mujoco.MjModel, data: mujoco.MjData) -> Evaluation:
         touched = bodies_touched_by_robot(model, data, self._robot)
         pos, _ = self.scoop_pose(data)
         lifted = pos[2] > self._scoop_rest_z + 0.02
-        self._grasped |= bool(model.body("obj_scoop").id in touched and lifted)
+        self._grasped |= bool(model.body(self.scoop_body).id in touched and lifted)
         n = len(self.particles)
         if lifted:
             self._collected = max(self._collected, float(self.in_dish(data).sum()) / n)
         in_bin = float(self.in_bin(model, data).sum()) / n
-        returned = self.returned(model, data, touched)
+        held = bool(self.tool_body) or self._grasped  # a robot's own tool needs no grasp
+        returned = self.returned(model, data, touched) and held
         credits = {
-            "grasped": float(self._grasped),
             "collected": min(1.0, self._collected / SUCCESS_FRACTION),
             "in_bin": min(1.0, in_bin / SUCCESS_FRACTION),
-            "returned": float(returned and self._grasped),
+            "returned": float(returned),
         }
-        success = in_bin >= SUCCESS_FRACTION and returned and self._grasped
+        if not self.tool_body:
+            credits = {"grasped": float(self._grasped), **credits}
+        success = in_bin >= SUCCESS_FRACTION and returned
         return Evaluation(float(np.mean(list(credits.values()))), bool(success), credits)
 
     @property

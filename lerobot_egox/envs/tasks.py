@@ -110,12 +110,13 @@ def open_box_xml(name: str, inner_half: tuple[float, float], height: float, rgba
     return f'<body name="{name}" mocap="true">{"".join(geoms)}</body>'
 
 
-def make_task(name: str, variant: str) -> Task:
-    """A task instance by name (``sort`` or ``scoop``)."""
+def make_task(name: str, variant: str, tool_body: str = "") -> Task:
+    """A task instance by name (``sort`` or ``scoop``); ``tool_body`` is the robot's own scoop tool, if any."""
     import importlib
 
     classes = {"sort": "lerobot_egox.envs.sort:SortTask", "scoop": "lerobot_egox.envs.scoop:ScoopTask"}
     if name not in classes:
         raise ValueError(f"unknown task {name!r}; known: {sorted(classes)}")
     module, cls = classes[name].split(":")
-    return getattr(importlib.import_module(module), cls)(variant)
+    task_cls = getattr(importlib.import_module(module), cls)
+    return task_cls(variant, tool_body) if name == "scoop" else task_cls(variant)

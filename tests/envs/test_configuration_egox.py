@@ -4,7 +4,7 @@ from lerobot.envs.configs import EnvConfig
 
 from lerobot_egox import layout
 from lerobot_egox.envs import EgoXEnvConfig
-from lerobot_egox.envs.registration import EMBODIMENT_NAMES, TASK_NAMES, VARIANTS, gym_id
+from lerobot_egox.envs.registration import SIMULATED, VARIANTS, gym_id
 
 
 def test_registered_choice_and_fields():
@@ -21,11 +21,19 @@ def test_registered_choice_and_fields():
     assert cfg.fps == layout.FPS
 
 
-def test_every_combination_is_registered():
-    for emb in EMBODIMENT_NAMES:
-        for task in TASK_NAMES:
+def test_every_simulated_combination_is_registered():
+    for emb, tasks in SIMULATED.items():
+        for task in tasks:
             for variant in VARIANTS:
                 assert gym_id(emb, task, variant) in gym.registry
+                assert EgoXEnvConfig(embodiment=emb, task=task, variant=variant).gym_id == gym_id(emb, task, variant)
+
+
+def test_unsimulated_pairs_raise():
+    with pytest.raises(ValueError, match="not simulated for z1"):
+        EgoXEnvConfig(embodiment="z1", task="sort")
+    with pytest.raises(ValueError, match="embodiment"):
+        EgoXEnvConfig(embodiment="g1")
 
 
 @pytest.mark.parametrize(

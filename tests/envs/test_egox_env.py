@@ -5,7 +5,9 @@ import pytest
 from lerobot_egox import geometry, layout
 from lerobot_egox.embodiments import get_embodiment
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, gym_id
+from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, SIMULATED, gym_id
+
+PAIRS = [(emb, task) for emb, tasks in SIMULATED.items() for task in tasks]
 
 
 def hold_action(obs: dict) -> np.ndarray:
@@ -16,9 +18,9 @@ def hold_action(obs: dict) -> np.ndarray:
     return action * obs["action_mask"]
 
 
-@pytest.mark.parametrize("embodiment", EMBODIMENT_NAMES)
+@pytest.mark.parametrize("embodiment", list(SIMULATED))
 def test_observation_follows_the_egox_layout(embodiment):
-    env = gym.make(gym_id(embodiment, "sort", "id"), image_size=(48, 64))
+    env = gym.make(gym_id(embodiment, SIMULATED[embodiment][0], "id"), image_size=(48, 64))
     obs, info = env.reset(seed=3)
     spec = get_embodiment(embodiment)
     assert obs["pixels"]["main"].shape == (48, 64, 3) and obs["pixels"]["main"].dtype == np.uint8
@@ -50,10 +52,10 @@ def test_fu_is_gravity_aligned_and_attached_to_the_main_camera():
     assert forward @ fu[:3, 0] > 0.5  # x points where the camera looks
 
 
-@pytest.mark.parametrize("task", ["sort", "scoop"])
-def test_holding_pose_scores_zero(task):
+@pytest.mark.parametrize(("embodiment", "task"), PAIRS)
+def test_holding_pose_scores_zero(embodiment, task):
     """A policy that commands the current pose never moves an object: the score stays 0, no success."""
-    env = EgoXEnv("xarm7", task, "id", obs_type="agent_pos")
+    env = EgoXEnv(embodiment, task, "id", obs_type="agent_pos")
     obs, _ = env.reset(seed=0)
     total = 0.0
     for _ in range(DEFAULT_EPISODE_STEPS[task]):

@@ -6,12 +6,9 @@ d7 0.097; every joint about its local z).
 
 from __future__ import annotations
 
-import numpy as np
-
 from lerobot_egox.embodiments import get_embodiment
-from lerobot_egox.envs.robot import TABLE_HEIGHT, EndEffector, RobotModel
+from lerobot_egox.envs.robot import TABLE_HEIGHT, EndEffector, RobotModel, camera_mount_xml
 from lerobot_egox.envs.robots import leap_hand
-from lerobot_egox.geometry import quat_from_matrix
 
 RANGES = {
     "joint1": (-6.283, 6.283),
@@ -36,21 +33,6 @@ def _joint(name: str) -> str:
 
 def _link(name: str, fromto: str, radius: float = 0.045) -> str:
     return f'<geom name="{name}" type="capsule" fromto="{fromto}" size="{radius}" rgba="0.92 0.92 0.94 1" mass="0.6"/>'
-
-
-def camera_mount_xml(pos: tuple[float, float, float], target: tuple[float, float, float], fovy: float = 70) -> str:
-    """A fixed camera mount at ``pos`` whose MuJoCo camera (looking along its -z) looks at ``target``."""
-    forward = np.asarray(target, dtype=float) - np.asarray(pos, dtype=float)
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    quat = quat_from_matrix(np.stack([right, up, -forward], axis=-1))
-    return (
-        f'<body name="camera_mount" pos="{pos[0]} {pos[1]} {pos[2]}">'
-        '<geom type="box" size="0.03 0.06 0.02" rgba="0.3 0.3 0.3 1" contype="0" conaffinity="0"/>'
-        f'<camera name="main" quat="{quat[0]:.6f} {quat[1]:.6f} {quat[2]:.6f} {quat[3]:.6f}" fovy="{fovy}"/></body>'
-    )
 
 
 def build() -> RobotModel:
