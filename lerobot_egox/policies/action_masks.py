@@ -3,9 +3,9 @@
 LeRobot 0.6.1 loads ``action`` at every chunk step (``action_delta_indices``) but every ``observation.*`` key,
 the action mask included, only at ``observation_delta_indices``. The target of chunk step ``s`` of a sample at
 global frame ``index`` is the action of frame ``index + s``, so its validity is that frame's action mask.
-:class:`ChunkActionMasks` holds the action mask of every frame of a dataset, bit-packed (8 bytes per frame,
-8 MB per million frames) plus the episode boundaries, and gathers the masks of ``index + s`` for a batch.
-Its buffers are not saved with the policy.
+:class:`ChunkActionMasks` holds the action mask of every frame of a dataset, bit-packed (8 bytes per frame), and
+each frame's episode end (4 bytes per frame): 12 MB per million frames. It gathers the masks of ``index + s`` for
+a batch and is not saved with the policy.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from lerobot_egox import layout
 
@@ -44,6 +44,8 @@ def read_action_masks(root: str | Path) -> tuple[np.ndarray, np.ndarray]:
         episodes.append(table.column("episode_index").to_numpy())
         masks.append(values > 0)
     index, episode, mask = np.concatenate(indices), np.concatenate(episodes), np.concatenate(masks)
+    if not len(index):
+        raise ValueError(f"{root}: the data files hold no frames")
     order = np.argsort(index, kind="stable")
     index, episode, mask = index[order], episode[order], mask[order]
     if not np.array_equal(index, np.arange(len(index))):
@@ -54,17 +56,22 @@ def read_action_masks(root: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return mask, episode
 
 
-class ChunkActionMasks(nn.Module):
-    """The action masks of every frame of one dataset (non-persistent buffers; move with the policy)."""
+class ChunkActionMasks:
+    """The action masks of every frame of one dataset. Plain tensors, not module buffers: not saved with the
+    policy and not broadcast by distributed training; they follow the batch's device on first use."""
 
     def __init__(self, masks: np.ndarray, episodes: np.ndarray) -> None:
-        super().__init__()
-        packed = np.packbits(masks, axis=1, bitorder="little")
-        self.register_buffer("packed", torch.from_numpy(packed), persistent=False)
+        self.packed = torch.from_numpy(np.packbits(masks, axis=1, bitorder="little"))
         starts = np.flatnonzero(np.diff(episodes, prepend=episodes[0] - 1))
-        self.register_buffer("episode_starts", torch.from_numpy(starts).long(), persistent=False)
-        self.register_buffer("bit", torch.tensor([1 << i for i in range(BITS)], dtype=torch.uint8), persistent=False)
+        ends = np.append(starts[1:], len(episodes))
+        # Per frame, the end (exclusive) of its episode; int32 (4 bytes per frame).
+        self.episode_end = torch.from_numpy(np.repeat(ends, ends - starts).astype(np.int32))
+        self.bit = torch.tensor([1 << i for i in range(BITS)], dtype=torch.uint8)
         self.n_frames = len(masks)
+
+    def _to(self, device: torch.device) -> None:
+        if self.packed.device != device:
+            self.packed, self.episode_end, self.bit = (t.to(device) for t in (self.packed, self.episode_end, self.bit))
 
     @classmethod
     def from_dataset(cls, root: str | Path) -> ChunkActionMasks:
@@ -75,12 +82,14 @@ class ChunkActionMasks(nn.Module):
 
         Raises if an unpadded step leaves the sample's episode or the dataset: the batch is not from this dataset.
         """
+        self._to(index.device)
         index = index.reshape(index.shape[0], -1)[:, 0].long()
         frames = index.unsqueeze(1) + torch.arange(chunk_size, device=index.device)
         keep = ~is_pad
-        outside = (frames >= self.n_frames) | (index.unsqueeze(1) < 0)
-        episode = torch.searchsorted(self.episode_starts, frames.clamp(0, self.n_frames - 1), right=True)
-        if bool((keep & (outside | (episode != episode[:, :1]))).any()):
+        if bool((index < 0).any() | (index >= self.n_frames).any()):
+            raise ValueError(f"the batch's 'index' lies outside the {self.n_frames} frames this policy read masks of")
+        end = self.episode_end[index].long().unsqueeze(1)
+        if bool((keep & (frames >= end)).any()):
             raise ValueError(
                 f"the batch's 'index' and '{layout.ACTION_KEY}_is_pad' do not match the dataset this policy read "
                 f"its action masks from ({self.n_frames} frames): train on the dataset the policy was built with"

@@ -17,7 +17,8 @@ Per embodiment ``e`` the policy owns (in ``self.embodiment_modules[e]``):
 All embodiments share one encoder-decoder trunk with a fixed set of output tokens. A batch that mixes embodiments
 is grouped by embodiment for the tokenizers and experts and runs the trunk once. States and actions are
 normalised per embodiment over valid dimensions (``lerobot_egox.statistics.valid_stats``); the policy returns
-unnormalised actions.
+unnormalised actions. The action loss counts, at chunk step ``s``, the dimensions valid in the action mask of frame
+``index + s``, read from the training dataset's files (``lerobot_egox.policies.action_masks``).
 """
 
 from __future__ import annotations
@@ -650,7 +651,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Training loss: sum over embodiments of weighted per-slot action losses plus weighted dreaming losses
-        (Eq. 16); ``reduction="none"`` gives per-sample losses instead. Logs the unweighted sums."""
+        (Eq. 16); ``reduction="none"`` gives per-sample losses instead. Logs the unweighted sums. The action loss
+        is masked per chunk step with the action masks of the chunk's frames when the policy was built with its
+        dataset (``dataset_meta``), else with the current frame's mask (see :meth:`_target_valid`)."""
         if self.config.dreaming and batch[layout.STATE_KEY].ndim != 3:
             raise ValueError(
                 f"{self.name} with dreaming needs observations at the dream offsets: train through lerobot-train "

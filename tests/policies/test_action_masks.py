@@ -59,6 +59,7 @@ def test_gathered_masks_on_a_merged_dataset(hand_leaves_dataset, tmp_path):
 
     other = write_synthetic_dataset(tmp_path / "g1", embodiments=("g1",), episodes=2, frames=20, seed=2, dropout=0.3)
     merged = merge_datasets([other, hand_leaves_dataset], tmp_path / "merged", repo_id="local/merged")
+    _check_gather(merged, "local/merged")
     assert _check_gather(merged, "local/merged", episodes=[3]) == 40 + 48 - 1
 
 
@@ -66,6 +67,7 @@ def test_mask_buffers_are_compact_and_not_saved(hand_leaves_dataset):
     policy = build_policy(hand_leaves_dataset, repo_id=REPO_ID)
     masks = policy.chunk_action_masks
     assert masks.packed.dtype == torch.uint8 and masks.packed.shape == (48, 8)  # 57 bits -> 8 bytes per frame
+    assert masks.episode_end.dtype == torch.int32 and masks.episode_end.tolist() == [24] * 24 + [48] * 24
     assert not any(key.startswith("chunk_action_masks") for key in policy.state_dict())
 
 
@@ -118,9 +120,12 @@ def test_masked_future_targets_do_not_change_the_loss(policy_and_batch):
 
 def test_a_batch_from_another_dataset_is_refused(policy_and_batch):
     policy, batch = policy_and_batch[:2]
-    shifted = dict(batch, index=batch["index"] + 1_000)
+    with pytest.raises(ValueError, match="lies outside the 48 frames"):
+        policy.forward(dict(batch, index=batch["index"] + 1_000))
+    crossing = dict(batch, index=torch.full_like(batch["index"], HUMAN_FRAMES - 2))
+    crossing[f"{layout.ACTION_KEY}_is_pad"] = torch.zeros_like(batch[f"{layout.ACTION_KEY}_is_pad"])
     with pytest.raises(ValueError, match="do not match the dataset"):
-        policy.forward(shifted)
+        policy.forward(crossing)
     flipped = dict(batch)
     flipped[layout.ACTION_MASK_KEY] = 1.0 - batch[layout.ACTION_MASK_KEY]
     with pytest.raises(ValueError, match="not from the dataset this policy was built with"):
