@@ -25,8 +25,10 @@ def source_features(mapping: dict) -> dict:
     return {"observation.state": vector, "action": dict(vector), mapping["camera"]: image}
 
 
-def test_there_are_example_mappings():
-    assert [p.stem for p in MAPPINGS] == ["xarm7"]
+def test_every_simulated_embodiment_has_an_example_mapping():
+    from lerobot_egox.envs.registration import SIMULATED
+
+    assert [p.stem for p in MAPPINGS] == sorted(SIMULATED)
 
 
 @pytest.mark.parametrize("path", MAPPINGS, ids=lambda p: p.stem)
@@ -38,19 +40,24 @@ def test_example_mapping_loads_against_its_model(path: Path):
     assert kinematics.fu is not None and set(kinematics.ee) == set(mapping.spec.sides)
 
 
-def test_xarm7_mapping_matches_the_simulator_state(tmp_path: Path):
+@pytest.mark.parametrize("path", MAPPINGS, ids=lambda p: p.stem)
+def test_mapping_matches_the_simulator_state(tmp_path: Path, path: Path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_egox.embodiments import get_embodiment
     from lerobot_egox.envs.egox_env import EgoXEnv, model_qadr
+    from lerobot_egox.envs.registration import SIMULATED
 
-    path = next(p for p in MAPPINGS if p.stem == "xarm7")
+    embodiment = path.stem
     raw = json.loads(path.read_text())
-    env = EgoXEnv(embodiment="xarm7", task="sort", obs_type="agent_pos")
+    env = EgoXEnv(embodiment=embodiment, task=SIMULATED[embodiment][0], obs_type="agent_pos")
     env.reset(seed=0)
-    columns = raw["robot_joints"]["columns"] + raw["ee_joints"]["columns"]
+    columns = [c for slot in ("robot_joints", "ee_joints") for c in raw.get(slot, {}).get("columns", [])]
     addresses = [model_qadr(env.model, j) for j in columns]
     features = source_features(raw)
-    dataset = LeRobotDataset.create("test/xarm7_joints", fps=layout.FPS, features=features, root=tmp_path / "src")
+    dataset = LeRobotDataset.create(
+        f"test/{embodiment}_joints", fps=layout.FPS, features=features, root=tmp_path / "src"
+    )
     rng = np.random.default_rng(0)
     expected = []
     for _ in range(FRAMES):
@@ -61,12 +68,12 @@ def test_xarm7_mapping_matches_the_simulator_state(tmp_path: Path):
         expected.append(env.egox_state())
         joints = env.data.qpos[addresses].astype(np.float32)
         image = np.zeros((64, 64, 3), dtype=np.uint8)
-        dataset.add_frame({"observation.state": joints, "action": joints, raw["camera"]: image, "task": "sort"})
+        dataset.add_frame({"observation.state": joints, "action": joints, raw["camera"]: image, "task": "demo"})
     dataset.save_episode()
     dataset.finalize()
     env.close()
 
-    episodes, settings = source_episodes(tmp_path / "src", "xarm7", path, (32, 32))
+    episodes, settings = source_episodes(tmp_path / "src", embodiment, path, (32, 32))
     convert(episodes, tmp_path / "out", source="test", settings=settings, image_size=(32, 32), progress=False)
     import pyarrow.parquet as pq
 
@@ -75,4 +82,5 @@ def test_xarm7_mapping_matches_the_simulator_state(tmp_path: Path):
     mask = np.stack(table[layout.STATE_MASK_KEY].to_numpy(zero_copy_only=False))
     # Every slot the simulator fills (poses, keypoints, joints) agrees with the converted value.
     np.testing.assert_allclose(state * mask, np.array(expected) * mask, atol=2e-5)
-    assert mask[:, layout.STATE.offsets["right_ee_keypoints"]].sum() == FRAMES * 12
+    keypoint_dims = 3 * get_embodiment(embodiment).num_keypoints
+    assert mask[:, layout.STATE.offsets["right_ee_keypoints"]].sum() == FRAMES * keypoint_dims
