@@ -22,7 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
-from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, TASK_NAMES, VARIANTS
+from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS
 
 
 def expert_episode(args: tuple[str, str, str, int]) -> tuple[bool, float, int]:
@@ -93,7 +93,7 @@ def main() -> None:
         print(f"{'embodiment':10s} {'task':6s} {'no render':>10s} {'render':>10s}")
         results["speed"] = {}
         for emb in args.embodiments:
-            for task in args.tasks:
+            for task in (t for t in args.tasks if t in SIMULATED[emb]):
                 plain = bench_speed(emb, task, args.steps, render=False)
                 rendered = bench_speed(emb, task, args.steps, render=True)
                 results["speed"][f"{emb}/{task}"] = {"no_render": plain, "render": rendered}
@@ -103,7 +103,7 @@ def main() -> None:
         print(f"\n## egox-collect frames/s ({args.collect_episodes} successful episodes, 96x96 video)")
         results["collect"] = {}
         for emb in args.embodiments:
-            for task in args.tasks:
+            for task in (t for t in args.tasks if t in SIMULATED[emb]):
                 fps, frames = bench_collect(emb, task, args.collect_episodes)
                 results["collect"][f"{emb}/{task}"] = {"frames_per_s": fps, "frames": frames}
                 print(f"{emb:10s} {task:6s} {fps:8.1f} frames/s ({frames} frames)")
@@ -114,7 +114,7 @@ def main() -> None:
         results["experts"] = {}
         with ProcessPoolExecutor(max_workers=max(1, min(args.workers, 2))) as pool:
             for emb in args.embodiments:
-                for task in args.tasks:
+                for task in (t for t in args.tasks if t in SIMULATED[emb]):
                     for variant in args.variants:
                         jobs = [(emb, task, variant, seed) for seed in range(args.seeds)]
                         runs = list(pool.map(expert_episode, jobs))

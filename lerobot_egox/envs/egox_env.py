@@ -11,6 +11,7 @@ import numpy as np
 
 from lerobot_egox import geometry, layout
 from lerobot_egox.envs.controller import Controller
+from lerobot_egox.envs.registration import SIMULATED
 from lerobot_egox.envs.robots import build_robot
 from lerobot_egox.envs.scene import SUBSTEPS, compiled_model
 from lerobot_egox.envs.tasks import Evaluation, make_task
@@ -43,8 +44,9 @@ class EgoXEnv(gym.Env):
         if obs_type not in ("pixels_agent_pos", "agent_pos"):
             raise ValueError(f"obs_type must be 'pixels_agent_pos' or 'agent_pos', got {obs_type!r}")
         self.obs_type = obs_type
+        if task not in SIMULATED.get(embodiment, ()):
+            raise ValueError(f"{embodiment}/{task} is not simulated; simulated: {SIMULATED}")
         self.robot = build_robot(embodiment)
-        self.spec_embodiment = self.robot.spec
         self.task_obj = make_task(task, variant, self.robot.tool_body)
         self.task = task
         self.variant = variant

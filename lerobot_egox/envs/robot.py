@@ -53,7 +53,6 @@ class RobotModel:
     home: dict[str, float]
     camera: str = "main"
     extra: str = ""
-    base_joints: tuple[str, ...] = ()
     tool_body: str = ""
 
     def effector(self, side: str) -> EndEffector:
@@ -64,7 +63,7 @@ class RobotModel:
 
     @property
     def actuated_joints(self) -> tuple[str, ...]:
-        out: list[str] = list(self.base_joints)
+        out: list[str] = []
         for ee in self.end_effectors:
             out += [*ee.arm_joints, *ee.ee_joints]
         return tuple(out)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, TASK_NAMES, VARIANTS
+from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS
 
 
 def expert_frames(
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     for emb in args.embodiments:
-        for task in args.tasks:
+        for task in (t for t in args.tasks if t in SIMULATED[emb]):
             for variant in args.variants:
                 frames, info = expert_frames(emb, task, variant, args.seed, args.size, args.count)
                 path = args.out / f"{emb}_{task}_{variant}.png"

@@ -99,3 +99,8 @@ def test_reset_is_deterministic_per_seed():
     np.testing.assert_array_equal(a["agent_pos"], b["agent_pos"])
     env.reset(seed=6)
     assert not np.array_equal(qa, env.data.qpos)
+
+
+def test_unsimulated_pair_raises():
+    with pytest.raises(ValueError, match="z1/sort is not simulated"):
+        EgoXEnv("z1", "sort", "id")

@@ -85,7 +85,7 @@ def posture(closed: bool) -> tuple[float, ...]:
     return tuple([finger[j] for _ in FINGERS for j in ("mcp", "rot", "pip", "dip")] + list(thumb.values()))
 
 
-def actuators_xml(prefix: str = "", kp: float = 5.0, force: float = 4.0) -> str:
+def actuators_xml(prefix: str = "", kp: float = 10.0, force: float = 8.0) -> str:
     """Position servos for the 16 hand joints."""
     return "".join(
         f'<position name="{j}" joint="{j}" kp="{kp}" dampratio="1" forcerange="{-force} {force}" ctrlrange="-2 2.5"/>'
