@@ -591,7 +591,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 f"{self.name} was built with a dataset and masks the action loss per chunk step from its frames' "
                 f"action masks, which needs the batch's global frame '{INDEX_KEY}' (LeRobot's training batches have it)"
             )
-        valid = self.chunk_action_masks.gather(batch[INDEX_KEY], self.config.chunk_size, ~step_ok)
+        valid = self.chunk_action_masks.gather(batch[INDEX_KEY].to(step_ok.device), self.config.chunk_size, ~step_ok)
         if not torch.equal(valid[:, 0], current):
             raise ValueError(
                 f"the batch's {layout.ACTION_MASK_KEY} differs from the training dataset's at the batch's "
