@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -147,3 +148,35 @@ def test_finetune_loading_reads_the_new_datasets_masks_and_inference_loading_doe
     assert torch.equal(finetune.chunk_action_masks.packed, policy.chunk_action_masks.packed)
     torch.testing.assert_close(finetune.forward(batch)[0], policy.forward(batch)[0], atol=1e-6, rtol=0)
     assert MXTPlusPolicy.from_pretrained(tmp_path / "model").chunk_action_masks is None
+
+
+def _write_data_file(root: Path, index: list[int], episodes: list[int]) -> None:
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    masks = np.ones((len(index), layout.ACTION.size), dtype=np.float32)
+    table = pa.table(
+        {
+            "index": index,
+            "episode_index": episodes,
+            layout.ACTION_MASK_KEY: pa.FixedSizeListArray.from_arrays(pa.array(masks.ravel()), layout.ACTION.size),
+        }
+    )
+    pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet")
+
+
+@pytest.mark.parametrize(
+    ("index", "episodes", "message"),
+    [([0, 2, 3], [0, 0, 1], "not 0 .. 2"), ([0, 1, 2], [0, 1, 0], "not contiguous")],
+)
+def test_inconsistent_data_files_are_refused(tmp_path, index, episodes, message):
+    _write_data_file(tmp_path, index, episodes)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        ChunkActionMasks.from_dataset(tmp_path)
+
+
+def test_a_dataset_without_local_data_files_is_refused(tmp_path):
+    with pytest.raises(FileNotFoundError, match=re.escape("not --dataset.streaming")):
+        ChunkActionMasks.from_dataset(tmp_path)
