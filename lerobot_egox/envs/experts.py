@@ -206,6 +206,8 @@ class ScoopExpert(Expert):
     and set the scoop back on the ledge. Scoop poses are planned for the scoop and mapped to the hand through the
     hand-to-scoop transform measured after the grasp."""
 
+    LANES: tuple[float, ...] = (-0.03, 0.03)  # lateral offsets of the passes from the box centre line
+
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str = "right") -> None:
         super().__init__(env, rng, side)
         self._phase = "grasp"
@@ -241,7 +243,7 @@ class ScoopExpert(Expert):
             return True
         if self._phase == "grasped":
             self._measure_grasp()
-            self._lanes = list(self.rng.permutation([-0.03, 0.03]))
+            self._lanes = list(self.rng.permutation(self.LANES))
             self._phase = "scoop"
         rest = task.rest_pose(model, data)
         if self._phase == "scoop":
