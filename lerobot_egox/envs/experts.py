@@ -21,6 +21,7 @@ SPEED = 0.3  # m/s of the end effector between key poses
 UP = np.array([0.0, 0.0, 1.0])
 PRE_GRASP = 0.35  # grip level while approaching an object: fingers half closed, clear of neighbours
 SWEEP = (0.13, 0.075)  # half extents (along, across) of the area the closing hand sweeps, metres
+SCOOP_MARGIN = 1.3  # the Scoop expert aims for this multiple of the task's success fraction in the bin
 PALM_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # hand x forward, palm facing down
 
 
@@ -85,6 +86,7 @@ class Expert:
         self._queue: deque[KeyPose] = deque()
         self._segment: list[tuple[np.ndarray, np.ndarray, float]] = []
         self.done = False
+        self.steps = 0
 
     # ---- planning helpers ------------------------------------------------------------------------------
     def _last(self) -> KeyPose:
@@ -115,6 +117,7 @@ class Expert:
     # ---- acting ----------------------------------------------------------------------------------------
     def act(self) -> np.ndarray:
         """The next EgoX action."""
+        self.steps += 1
         if not self._segment:
             if not self._queue and not self.done and not self.plan():
                 self.done = True
@@ -207,6 +210,8 @@ class ScoopExpert(Expert):
     hand-to-scoop transform measured after the grasp."""
 
     LANES: tuple[float, ...] = (-0.03, 0.03)  # lateral offsets of the passes from the box centre line
+    DRAG_CLEARANCE = 0.002  # planned height of the dish's lip above the box floor while dragging
+    EXTRA_PASS_BEFORE = 250  # steps: later than this, no extra pass is started (it would not fit the episode)
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str = "right") -> None:
         super().__init__(env, rng, side)
@@ -251,6 +256,10 @@ class ScoopExpert(Expert):
             if not self._lanes:
                 self._phase = "return"
             return True
+        short = task.in_bin(model, data).mean() < SCOOP_MARGIN * task.success_fraction
+        if self._phase == "return" and short and self.steps < self.EXTRA_PASS_BEFORE:
+            self._scoop_pass(float(self.rng.uniform(-0.035, 0.035)))  # not enough in the bin yet: once more
+            return True
         if self._phase == "return":
             self._move_scoop(rest + UP * 0.06, 0.0, speed=0.25)
             self._phase = "lower"
@@ -280,7 +289,7 @@ class ScoopExpert(Expert):
         start_x = box[0] - scoop.BOX_INNER[0] + dx + 0.008
         end_x = box[0] + scoop.BOX_INNER[0] - dx - 0.012
         y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
-        low = floor + dx * np.sin(lip_pitch) + 0.002
+        low = floor + dx * np.sin(lip_pitch) + self.DRAG_CLEARANCE
         top = box[2] + scoop.BOX_HEIGHT
         self._move_scoop([start_x, y, top + 0.05], lip_pitch, speed=0.25)
         self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
@@ -296,7 +305,10 @@ class ScoopExpert(Expert):
 
 class ToolScoopExpert(ScoopExpert):
     """Scoop with a robot whose tool is the scoop (Z1): the same passes, no grasp, and the tool is set down on
-    the ledge at the end (and held there)."""
+    the ledge at the end (and held there). A rigid tool has no grasp compliance, so its lip is pressed slightly
+    into the floor while dragging."""
+
+    DRAG_CLEARANCE = -0.003
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str = "right") -> None:
         super().__init__(env, rng, side)

@@ -97,6 +97,7 @@ class ScoopTask(Task):
         super().__init__(variant)
         self.tool_body = tool_body
         self.scoop_body = tool_body or "obj_scoop"
+        self.success_fraction = SUCCESS_FRACTION
         self.particles: list[str] = []
         self._robot: np.ndarray | None = None
 
