@@ -46,6 +46,45 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,...nj->...ni", transform[..., :3, :3], points) + transform[..., None, :3, 3]
 
 
+def _elementary(angle: float | np.ndarray, axis: int) -> np.ndarray:
+    angle = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.zeros((*angle.shape, 3, 3))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    out[..., axis, axis] = 1.0
+    out[..., i, i], out[..., i, j], out[..., j, i], out[..., j, j] = c, -s, s, c
+    return out
+
+
+def rot_x(angle: float | np.ndarray) -> np.ndarray:
+    """Rotation(s) about x by ``angle`` (scalar or array) radians."""
+    return _elementary(angle, 0)
+
+
+def rot_y(angle: float | np.ndarray) -> np.ndarray:
+    """Rotation(s) about y by ``angle`` (scalar or array) radians."""
+    return _elementary(angle, 1)
+
+
+def rot_z(angle: float | np.ndarray) -> np.ndarray:
+    """Rotation(s) about z by ``angle`` (scalar or array) radians."""
+    return _elementary(angle, 2)
+
+
+def slerp(r0: np.ndarray, r1: np.ndarray, fraction: float) -> np.ndarray:
+    """The rotation ``fraction`` of the way from ``r0`` to ``r1`` along the shortest arc (3x3 matrices)."""
+    q0, q1 = quat_from_matrix(r0), quat_from_matrix(r1)
+    dot = float(q0 @ q1)
+    if dot < 0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + fraction * (q1 - q0)
+    else:
+        theta = np.arccos(dot)
+        q = (np.sin((1 - fraction) * theta) * q0 + np.sin(fraction * theta) * q1) / np.sin(theta)
+    return matrix_from_quat(q)
+
+
 def rot6d_from_matrix(rotation: np.ndarray) -> np.ndarray:
     """``(..., 3, 3)`` -> ``(..., 6)``: column 0 then column 1."""
     return np.concatenate([rotation[..., :, 0], rotation[..., :, 1]], axis=-1)

@@ -20,23 +20,8 @@ _SIDE_Y = {"left": 0.2, "right": -0.2}
 
 
 def _rotation(angles: np.ndarray) -> np.ndarray:
-    """Rotation matrices from small (T, 3) roll-pitch-yaw angles."""
-    cr, sr = np.cos(angles[:, 0]), np.sin(angles[:, 0])
-    cp, sp = np.cos(angles[:, 1]), np.sin(angles[:, 1])
-    cy, sy = np.cos(angles[:, 2]), np.sin(angles[:, 2])
-    rz = np.stack(
-        [np.stack([cy, -sy, 0 * cy], -1), np.stack([sy, cy, 0 * cy], -1), np.stack([0 * cy, 0 * cy, 1 + 0 * cy], -1)],
-        -2,
-    )
-    ry = np.stack(
-        [np.stack([cp, 0 * cp, sp], -1), np.stack([0 * cp, 1 + 0 * cp, 0 * cp], -1), np.stack([-sp, 0 * cp, cp], -1)],
-        -2,
-    )
-    rx = np.stack(
-        [np.stack([1 + 0 * cr, 0 * cr, 0 * cr], -1), np.stack([0 * cr, cr, -sr], -1), np.stack([0 * cr, sr, cr], -1)],
-        -2,
-    )
-    return rz @ ry @ rx
+    """Rotation matrices from (T, 3) roll-pitch-yaw angles."""
+    return geometry.rot_z(angles[:, 2]) @ geometry.rot_y(angles[:, 1]) @ geometry.rot_x(angles[:, 0])
 
 
 def _smooth(rng: np.random.Generator, frames: int, dims: int, scale: float) -> np.ndarray:

@@ -101,3 +101,17 @@ def test_camera_looking_down_has_no_forward_axis():
     down = geometry.se3(np.diag([1.0, -1.0, -1.0]), np.zeros(3))
     with pytest.raises(ValueError, match="forward axis"):
         geometry.gravity_aligned_frame(down, camera_forward=(0, 0, 1))
+
+
+def test_elementary_rotations_and_slerp():
+    angles = np.array([0.3, -1.2])
+    for rot, axis in ((geometry.rot_x, 0), (geometry.rot_y, 1), (geometry.rot_z, 2)):
+        r = rot(angles)
+        assert r.shape == (2, 3, 3) and geometry.rotation_error(r).max() < 1e-12
+        assert np.allclose(r[:, :, axis], np.eye(3)[axis])  # the axis is fixed
+        assert np.allclose(rot(0.3) @ rot(0.5), rot(0.8))
+    assert np.allclose(geometry.rot_z(np.pi / 2) @ [1, 0, 0], [0, 1, 0])
+    assert np.allclose(geometry.rot_y(np.pi / 2) @ [0, 0, 1], [1, 0, 0])
+    r0, r1 = geometry.rot_z(0.2), geometry.rot_z(1.0)
+    assert np.allclose(geometry.slerp(r0, r1, 0.25), geometry.rot_z(0.4))
+    assert np.allclose(geometry.slerp(r0, r1, 0.0), r0) and np.allclose(geometry.slerp(r0, r1, 1.0), r1)

@@ -35,16 +35,6 @@ class KeyPose:
     steps: int
 
 
-def rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rot_y(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
 def face_yaw(yaw: float) -> float:
     """The yaw in [-pi/4, pi/4] aligned with a face normal of a square object at ``yaw``."""
     return float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
@@ -52,20 +42,6 @@ def face_yaw(yaw: float) -> float:
 
 def yaw_of(rotation: np.ndarray) -> float:
     return float(np.arctan2(rotation[1, 0], rotation[0, 0]))
-
-
-def slerp(r0: np.ndarray, r1: np.ndarray, a: float) -> np.ndarray:
-    """Rotation a fraction ``a`` of the way from ``r0`` to ``r1`` (shortest path)."""
-    q0, q1 = geometry.quat_from_matrix(r0), geometry.quat_from_matrix(r1)
-    dot = float(q0 @ q1)
-    if dot < 0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + a * (q1 - q0)
-    else:
-        theta = np.arccos(dot)
-        q = (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
-    return geometry.matrix_from_quat(q)
 
 
 class Expert:
@@ -131,7 +107,7 @@ class Expert:
                     self._segment.append(
                         (
                             start[0] + (key.pos - start[0]) * a,
-                            slerp(start[1], key.rot, a),
+                            geometry.slerp(start[1], key.rot, a),
                             start[2] + (key.grip - start[2]) * a,
                         )
                     )
@@ -151,7 +127,7 @@ class Expert:
         return action * self.env.robot.spec.action_mask
 
     def palm_down(self, yaw: float) -> np.ndarray:
-        return rot_z(yaw) @ PALM_DOWN
+        return geometry.rot_z(yaw) @ PALM_DOWN
 
 
 class SortExpert(Expert):
@@ -227,7 +203,7 @@ class ScoopExpert(Expert):
 
     def _move_scoop(self, pos, pitch: float, speed: float = SPEED) -> None:
         """Queue the hand pose that puts the scoop frame at ``pos`` with the dish pitched ``pitch`` (front down)."""
-        world_scoop = geometry.se3(rot_y(pitch), np.asarray(pos, dtype=float))
+        world_scoop = geometry.se3(geometry.rot_y(pitch), np.asarray(pos, dtype=float))
         world_palm = world_scoop @ self._scoop_from_palm
         self.move(world_palm[:3, 3], world_palm[:3, :3], speed=speed)
 

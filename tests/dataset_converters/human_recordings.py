@@ -14,6 +14,8 @@ import av
 import h5py
 import numpy as np
 
+from lerobot_egox import geometry
+
 SRC_FPS = 30
 NUM_FRAMES = 40
 VIDEO_HW = (120, 160)
@@ -27,16 +29,6 @@ LEFT_OUT_OF_VIEW = range(10, 16)  # source frames where the left wrist is far to
 RIGHT_LOW_CONFIDENCE = range(20, 24)  # source frames with right wrist confidence 0.1
 INDEX_TIP_LOW_CONFIDENCE = range(30, 34)  # source frames with a low right index-tip confidence
 EGODEX_FINGERTIPS = ("ThumbTip", "IndexFingerTip", "MiddleFingerTip", "RingFingerTip", "LittleFingerTip")
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
 def wrist_rotation_fu(i: int) -> np.ndarray:
@@ -56,7 +48,7 @@ def scene(num_frames: int = NUM_FRAMES) -> dict:
     camera, fu, wrists, tips = [], [], {"left": [], "right": []}, {"left": [], "right": []}
     for i in range(num_frames):
         origin = np.array([STEP_X * i, 1.6, 0.0])
-        yaw = rot_y(YAW_RATE * i)
+        yaw = geometry.rot_y(YAW_RATE * i)
         # F_u axes in the world: x forward (initially world -z), y left (initially world -x), z up (world y).
         r_world_fu = yaw @ np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
         forward, left, up = r_world_fu.T

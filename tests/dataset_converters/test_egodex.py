@@ -14,7 +14,6 @@ from human_recordings import (
     STEP_X,
     TIPS_WRIST,
     YAW_RATE,
-    rot_z,
     wrist_position_fu,
     wrist_rotation_fu,
     write_egodex_episode,
@@ -38,7 +37,7 @@ def test_known_geometry_converts_to_known_fu_values(tmp_path: Path):
     for k, frame in enumerate(frames):
         i = 2 * k  # the source frame of EgoX frame k
         # Body pose: the head moved STEP_X * i along world x (= -y in F_u at the start) and yawed left.
-        expected_body = geometry.se3(rot_z(YAW_RATE * i), [0.0, -STEP_X * i, 0.0])
+        expected_body = geometry.se3(geometry.rot_z(YAW_RATE * i), [0.0, -STEP_X * i, 0.0])
         np.testing.assert_allclose(frame["state"]["body_pose"], expected_body, atol=1e-5)
         # The right wrist: the known F_u position and orientation, whatever the camera pitch.
         if i not in RIGHT_LOW_CONFIDENCE:
@@ -48,7 +47,7 @@ def test_known_geometry_converts_to_known_fu_values(tmp_path: Path):
             np.testing.assert_allclose(frame["state"]["right_ee_keypoints"], TIPS_WRIST, atol=1e-5)
         # Action: the next EgoX frame's wrist, expressed in the current F_u (which has yawed less).
         if k < len(frames) - 1 and i + 2 not in RIGHT_LOW_CONFIDENCE and i not in RIGHT_LOW_CONFIDENCE:
-            dyaw = rot_z(YAW_RATE * 2)
+            dyaw = geometry.rot_z(YAW_RATE * 2)
             step = np.array([-STEP_X * 2 * np.sin(YAW_RATE * i), -STEP_X * 2 * np.cos(YAW_RATE * i), 0.0])
             np.testing.assert_allclose(
                 frame["action"]["right_ee_pose"][:3, 3], step + dyaw @ wrist_position_fu("right", i + 2), atol=1e-5
