@@ -114,11 +114,6 @@ class ScoopTask(Task):
             )
         return "".join(parts)
 
-    def lighting(self) -> str:
-        if self.variant == "ood":
-            return '<light pos="0.9 -0.6 2.0" dir="-0.4 0.3 -1" diffuse="0.6 0.5 0.35"/>'
-        return ""
-
     # ---- layout of the episode -----------------------------------------------------------------------------
     def box_pos(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         return data.mocap_pos[model.body("fix_litterbox").mocapid[0]].copy()

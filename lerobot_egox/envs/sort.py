@@ -76,11 +76,6 @@ class SortTask(Task):
             )
         return "".join(parts)
 
-    def lighting(self) -> str:
-        if self.variant == "ood":
-            return '<light pos="0.9 -0.6 2.0" dir="-0.4 0.3 -1" diffuse="0.6 0.5 0.35"/>'
-        return ""
-
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
         self._robot = robot_body_mask(model)
         n = int(rng.integers(2, MAX_BLOCKS + 1))

@@ -13,6 +13,9 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+# The held-out lighting of every ``ood`` variant: a warm key light from the side.
+OOD_LIGHT = '<light pos="0.9 -0.6 2.0" dir="-0.4 0.3 -1" diffuse="0.6 0.5 0.35"/>'
+
 
 @dataclass
 class Evaluation:
@@ -38,8 +41,8 @@ class Task(abc.ABC):
         """MJCF bodies placed in the worldbody (every object the variant can use)."""
 
     def lighting(self) -> str:
-        """The key light (MJCF); ``ood`` variants may change it."""
-        return ""
+        """The key light (MJCF) replacing the scene default: ``ood`` variants use a warm light from the side."""
+        return OOD_LIGHT if self.variant == "ood" else ""
 
     @abc.abstractmethod
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
