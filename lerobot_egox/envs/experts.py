@@ -188,6 +188,7 @@ class ScoopExpert(Expert):
     LANES: tuple[float, ...] = (-0.03, 0.03)  # lateral offsets of the passes from the box centre line
     DRAG_CLEARANCE = 0.002  # planned height of the dish's lip above the box floor while dragging
     EXTRA_PASS_BEFORE = 250  # steps: later than this, no extra pass is started (it would not fit the episode)
+    TIP_BACK = (-0.4, 0.1)  # pitch (rad) the dish is tipped back to at the far wall, and the speed of that move
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str = "right") -> None:
         super().__init__(env, rng, side)
@@ -234,7 +235,7 @@ class ScoopExpert(Expert):
             return True
         short = task.in_bin(model, data).mean() < SCOOP_MARGIN * task.success_fraction
         if self._phase == "return" and short and self.steps < self.EXTRA_PASS_BEFORE:
-            self._scoop_pass(float(self.rng.uniform(-0.035, 0.035)))  # not enough in the bin yet: once more
+            self._scoop_pass(self._extra_lane())  # not enough in the bin yet: once more
             return True
         if self._phase == "return":
             self._move_scoop(rest + UP * 0.06, 0.0, speed=0.25)
@@ -251,6 +252,10 @@ class ScoopExpert(Expert):
             self._phase = "done"
             return True
         return False
+
+    def _extra_lane(self) -> float:
+        """The lateral offset of an extra pass from the box centre line."""
+        return float(self.rng.uniform(-0.035, 0.035))
 
     def _scoop_pass(self, lane: float) -> None:
         """One pass: lower the front-down dish at the near wall, drag it to the far wall, tip it back, lift it,
@@ -270,8 +275,9 @@ class ScoopExpert(Expert):
         self._move_scoop([start_x, y, top + 0.05], lip_pitch, speed=0.25)
         self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
         self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
-        self._move_scoop([end_x, y, low + 0.01], -0.4, speed=0.1)
-        self._move_scoop([end_x - 0.02, y, top + 0.1], -0.4, speed=0.2)
+        tip_pitch, tip_speed = self.TIP_BACK
+        self._move_scoop([end_x, y, low + 0.01], tip_pitch, speed=tip_speed)
+        self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
         bin_pos = task.bin_pos(model, data)
         over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
         self._move_scoop(over, -0.4, speed=0.25)
@@ -285,15 +291,42 @@ class ToolScoopExpert(ScoopExpert):
     into the floor while dragging."""
 
     DRAG_CLEARANCE = -0.003
+    EXTRA_PASS_BEFORE = 340  # the tool needs no release: a pass, the return and a hold fit in the rest
+    LANE_RANGE = 0.04  # metres: the dish stays clear of the box's side walls
+    LANE_STEPS = 17
+    TIP_BACK = (-0.7, 0.07)  # a rigid dish keeps its catch when tipped back further and slower
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str = "right") -> None:
         super().__init__(env, rng, side)
         self._phase = "grasped"
 
+    def _extra_lane(self) -> float:
+        """The lane whose dish-wide strip holds the most particles still in the box (privileged positions), with a
+        random pick among equally full lanes."""
+        from lerobot_egox.envs import scoop
+
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        box = task.box_pos(model, data)
+        rel = task.particle_positions(data) - box
+        in_box = (np.abs(rel[:, 0]) < scoop.BOX_INNER[0]) & (np.abs(rel[:, 1]) < scoop.BOX_INNER[1])
+        in_box &= rel[:, 2] < scoop.BOX_HEIGHT
+        lanes = np.linspace(-self.LANE_RANGE, self.LANE_RANGE, self.LANE_STEPS)
+        counts = np.array([(in_box & (np.abs(rel[:, 1] - lane) < scoop.DISH[1] - 0.005)).sum() for lane in lanes])
+        return float(self.rng.choice(lanes[counts == counts.max()]))
+
     def plan(self) -> bool:
         if self._phase == "release":
             self.grip(0.0, steps=30)  # the tool has no grip: this holds the pose on the ledge
             self._phase = "done"
+            return True
+        if self._phase == "done":
+            task, model, data = self.env.task_obj, self.env.model, self.env.data
+            if task.in_bin(model, data).mean() < task.success_fraction and self.steps < self.EXTRA_PASS_BEFORE:
+                self._move_scoop(task.rest_pose(model, data) + UP * 0.06, 0.0, speed=0.15)  # lift off the ledge
+                self._scoop_pass(self._extra_lane())
+                self._phase = "return"
+            else:
+                self.grip(0.0, steps=30)  # keep the tool on the ledge until the episode ends
             return True
         return super().plan()
 

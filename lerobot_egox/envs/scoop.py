@@ -157,6 +157,10 @@ class ScoopTask(Task):
         self._collected = 0.0
         self._particle_ids = np.array([model.body(p).id for p in self.particles])
 
+    def particle_positions(self, data: mujoco.MjData) -> np.ndarray:
+        """World positions of the litter particles, (n, 3)."""
+        return data.xpos[self._particle_ids].copy()
+
     # ---- scoring -----------------------------------------------------------------------------------------
     def scoop_pose(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         body = data.body(self.scoop_body)
