@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from lerobot_egox import geometry
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.tasks import (
     Evaluation,
@@ -24,7 +25,6 @@ from lerobot_egox.envs.tasks import (
     open_box_xml,
     robot_body_mask,
     set_free_pose,
-    yaw_quat,
 )
 
 MAX_BLOCKS = 4
@@ -111,7 +111,11 @@ class SortTask(Task):
             xy = self._sample_xy(rng, placed)
             placed.append(xy)
             set_free_pose(
-                model, data, body, (*xy, TABLE_HEIGHT + halves[i] + 1e-4), yaw_quat(rng.uniform(-np.pi, np.pi))
+                model,
+                data,
+                body,
+                (*xy, TABLE_HEIGHT + halves[i] + 1e-4),
+                geometry.quat_from_matrix(geometry.rot_z(rng.uniform(-np.pi, np.pi))),
             )
             model.geom_rgba[model.geom(body).id] = (*palette[order[i]], 1.0)
             self.blocks.append(Block(body, str(order[i]), halves[i]))

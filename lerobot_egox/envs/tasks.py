@@ -72,10 +72,6 @@ def set_free_pose(model: mujoco.MjModel, data: mujoco.MjData, body: str, pos, qu
     data.qvel[dadr : dadr + 6] = 0.0
 
 
-def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
-    return (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
-
-
 def robot_body_mask(model: mujoco.MjModel) -> np.ndarray:
     """Boolean per body: True for bodies of the robot (not world, not ``obj_*``, not ``fix_*``)."""
     mask = np.zeros(model.nbody, dtype=bool)
