@@ -1,8 +1,15 @@
-"""The low-level controller: EgoX action targets (poses in F_u, EE link keypoints) -> actuator set-points.
+"""The low-level controller: EgoX action targets (body pose, EE poses in F_u, EE link keypoints) -> actuator
+set-points.
 
-Arms follow their EE pose targets through differential IK with mink on the robot-only kinematic model; hands
-follow keypoint targets by damped least-squares retargeting of the fingers on the same model. Slots the
-embodiment does not have (its structural action mask) are ignored.
+Arms (and the body joints: base, trunk, torso, head) follow their targets through one differential-IK problem
+with mink on the robot-only kinematic model; hands and grippers follow keypoint targets by damped least-squares
+retargeting of their joints on the same model. Slots the embodiment does not have (its structural action mask)
+are ignored.
+
+Frames. For an embodiment with a body-pose action, the action's body pose is the target of F_u relative to F_u at
+the episode start, and its EE poses are targets in that target F_u (the frame the EE will be seen from once the
+body got there, as in recorded data where the action is the next frame's state). Without a body-pose action the
+EE targets are in the current F_u.
 """
 
 from __future__ import annotations
@@ -18,6 +25,8 @@ from lerobot_egox.envs.scene import kinematic_model
 IK_ITERATIONS = 3
 RETARGET_ITERATIONS = 6
 RETARGET_DAMPING = 2e-4
+POSTURE_COST = 1e-2  # a light pull toward the reset posture, for every joint ...
+HELD_COST = 1e2  # ... and a strong one for the robot's held joints, which the IK then leaves in place
 
 
 class Controller:
@@ -32,7 +41,14 @@ class Controller:
             ee.side: mink.FrameTask(ee.ee_site, "site", position_cost=1.0, orientation_cost=0.3, lm_damping=1e-2)
             for ee in robot.end_effectors
         }
-        self.posture = mink.PostureTask(self.kin, cost=1e-2)
+        cost = np.full(self.kin.nv, POSTURE_COST)
+        for joint in robot.held_joints:
+            cost[self.kin.jnt_dofadr[self.kin.joint(joint).id]] = HELD_COST
+        self.posture = mink.PostureTask(self.kin, cost=cost)
+        self.body_task = None
+        if robot.body_frame and robot.spec.body_pose_action:
+            self.body_task = mink.FrameTask(robot.body_frame, "body", position_cost=1.0, orientation_cost=1.0)
+        self._fu_from_body = np.eye(4)
         self.limits = [mink.ConfigurationLimit(self.kin)]
         joints = robot.actuated_joints
         self._kin_qadr = np.array([self.kin.jnt_qposadr[self.kin.joint(j).id] for j in joints])
@@ -44,20 +60,24 @@ class Controller:
     def joint_index(self, joints: tuple[str, ...]) -> np.ndarray:
         return np.array([self._index[j] for j in joints], dtype=int)
 
-    def reset(self, data: mujoco.MjData) -> None:
-        """Start from the measured joint positions of the simulated robot."""
+    def reset(self, data: mujoco.MjData, world_from_fu: np.ndarray) -> None:
+        """Start from the measured joint positions of the simulated robot and its current F_u."""
         q = self.kin.qpos0.copy()
         q[self._kin_qadr] = data.qpos[self._qadr]
         self.configuration.update(q)
         self.posture.set_target(q)
         self.targets = data.qpos[self._qadr].copy()
+        if self.body_task is not None:
+            world_from_body = self.configuration.get_transform_frame_to_world(self.robot.body_frame, "body")
+            self._fu_from_body = geometry.se3_inverse(world_from_fu) @ world_from_body.as_matrix()
 
     def apply(self, targets: np.ndarray, data: mujoco.MjData) -> None:
         """Write joint set-points to the actuators."""
         data.ctrl[self._actuator] = targets
 
-    def command(self, action: np.ndarray, world_from_fu: np.ndarray) -> np.ndarray:
-        """Joint set-points (in :attr:`RobotModel.actuated_joints` order) for an EgoX ``action`` vector."""
+    def command(self, action: np.ndarray, world_from_fu: np.ndarray, world_from_fu0: np.ndarray) -> np.ndarray:
+        """Joint set-points (in :attr:`RobotModel.actuated_joints` order) for an EgoX ``action`` vector, given the
+        current F_u and F_u at the episode start (world frames)."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (layout.ACTION.size,):
             raise ValueError(f"action must have shape ({layout.ACTION.size},), got {action.shape}")
@@ -66,6 +86,10 @@ class Controller:
         slots = layout.ACTION.split(action)
         sizes = self.robot.spec.slot_sizes(layout.ACTION_KEY)
         tasks = [self.posture]
+        if self.body_task is not None:
+            world_from_fu = world_from_fu0 @ geometry.transform_from_pose9(slots["body_pose"])
+            self.body_task.set_target(mink.SE3.from_matrix(world_from_fu @ self._fu_from_body))
+            tasks.append(self.body_task)
         for ee in self.robot.end_effectors:
             name = f"{ee.side}_ee_pose"
             if name in sizes:
@@ -96,6 +120,12 @@ class Controller:
         idx = np.array([self.kin.jnt_dofadr[self.kin.joint(j).id] for j in ee.ee_joints])
         lo = np.array([self.kin.jnt_range[self.kin.joint(j).id][0] for j in ee.ee_joints])
         hi = np.array([self.kin.jnt_range[self.kin.joint(j).id][1] for j in ee.ee_joints])
+        # d(follower)/d(leader) folds the coupled joints' Jacobian columns into their leaders'.
+        chain = np.zeros((self.kin.nv, len(idx)))
+        chain[idx, np.arange(len(idx))] = 1.0
+        leader = {j: i for i, j in enumerate(ee.ee_joints)}
+        for follower, lead, ratio, _ in ee.coupled:
+            chain[self.kin.jnt_dofadr[self.kin.joint(follower).id], leader[lead]] = ratio
         q = np.clip(q_prev.astype(np.float64), lo, hi)
         jac = np.zeros((3, self.kin.nv))
         for _ in range(RETARGET_ITERATIONS):
@@ -105,7 +135,7 @@ class Controller:
             rows = []
             for site in ee.keypoint_sites:
                 mujoco.mj_jacSite(self.kin, self.kin_data, jac, None, self.kin.site(site).id)
-                rows.append(rot.T @ jac[:, idx])
+                rows.append(rot.T @ jac @ chain)
             j = np.vstack(rows)
             step = np.linalg.solve(j.T @ j + RETARGET_DAMPING * np.eye(len(idx)), j.T @ err)
             q = np.clip(q + step, lo, hi)
@@ -114,6 +144,9 @@ class Controller:
     def _set_ee(self, ee: EndEffector, ee_q: np.ndarray) -> None:
         qpos = self.configuration.q.copy()
         qpos[[self.kin.jnt_qposadr[self.kin.joint(j).id] for j in ee.ee_joints]] = ee_q
+        leader = dict(zip(ee.ee_joints, ee_q, strict=True))
+        for follower, lead, ratio, offset in ee.coupled:
+            qpos[self.kin.jnt_qposadr[self.kin.joint(follower).id]] = offset + ratio * leader[lead]
         self.kin_data.qpos[:] = qpos
         mujoco.mj_kinematics(self.kin, self.kin_data)
         mujoco.mj_comPos(self.kin, self.kin_data)

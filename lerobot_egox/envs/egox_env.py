@@ -84,6 +84,11 @@ class EgoXEnv(gym.Env):
         """The current unified egocentric frame F_u in world coordinates."""
         return geometry.gravity_aligned_frame(self.world_from_camera(), CAMERA_FORWARD)
 
+    @property
+    def world_from_fu0(self) -> np.ndarray:
+        """F_u at the episode's first observation, in world coordinates."""
+        return self._fu0
+
     def world_from_site(self, site: str) -> np.ndarray:
         s = self.data.site(site)
         return geometry.se3(s.xmat.reshape(3, 3), s.xpos)
@@ -94,9 +99,13 @@ class EgoXEnv(gym.Env):
         mujoco.mj_resetData(self.model, self.data)
         for joint, value in self.robot.home.items():
             self.data.qpos[model_qadr(self.model, joint)] = value
+        for ee in self.robot.end_effectors:
+            for follower, leader, ratio, offset in ee.coupled:
+                q_leader = self.data.qpos[model_qadr(self.model, leader)]
+                self.data.qpos[model_qadr(self.model, follower)] = offset + ratio * q_leader
         self.task_obj.reset(self.model, self.data, self.np_random)
         mujoco.mj_forward(self.model, self.data)
-        self.controller.reset(self.data)
+        self.controller.reset(self.data, self.world_from_fu())
         self.controller.apply(self.controller.targets, self.data)
         for _ in range(SETTLE_STEPS):
             mujoco.mj_step(self.model, self.data)
@@ -107,7 +116,7 @@ class EgoXEnv(gym.Env):
 
     def step(self, action: np.ndarray):
         previous = self.controller.targets.copy()
-        targets = self.controller.command(np.asarray(action), self.world_from_fu())
+        targets = self.controller.command(np.asarray(action), self.world_from_fu(), self._fu0)
         for k in range(1, SUBSTEPS + 1):
             self.controller.apply(previous + (targets - previous) * (k / SUBSTEPS), self.data)
             mujoco.mj_step(self.model, self.data)

@@ -22,8 +22,15 @@ class EndEffector:
 
     ``arm_joints`` are moved by IK toward the EE pose target at site ``ee_site``; ``ee_joints`` (hand or gripper,
     in the embodiment spec's order for this side) are set from EE link keypoint targets; ``keypoint_sites`` are
-    the sites whose positions in the EE frame are the EE link keypoints (spec order). ``grasp_offset`` is the EE
-    height of the palm above a grasped object's centre in a top-down grasp, used by experts.
+    the sites whose positions in the EE frame are the EE link keypoints (spec order). ``coupled`` lists passive
+    joints that follow an EE joint, as ``(follower, leader, ratio, offset)`` with
+    ``q_follower = offset + ratio * q_leader`` (an MJCF joint equality, see :func:`coupling_xml`; the controller's
+    kinematics apply the same law). ``grasp_depth`` is the EE height above a grasped object's centre in a
+    top-down grasp, used by experts.
+
+    EE frame convention, shared by every embodiment so that experts work on all of them: z is the approach
+    direction (it points down in a top-down grasp: out of a palm, along a gripper's fingers), x is the closing
+    direction (a thumb toward the fingers, one jaw toward the other) or, for a tool, its forward direction.
     """
 
     side: str
@@ -33,6 +40,7 @@ class EndEffector:
     ee_joints: tuple[str, ...] = ()
     open_posture: tuple[float, ...] = ()
     closed_posture: tuple[float, ...] = ()
+    coupled: tuple[tuple[str, str, float, float], ...] = ()
     grasp_depth: float = 0.0
 
 
@@ -44,6 +52,13 @@ class RobotModel:
     top level (contact exclusions, equalities). Every actuator is a position servo named after its joint.
     ``home`` maps joint names to their initial angles. ``camera`` is the main (egocentric) camera. ``tool_body``
     names a rigid tool body of the robot that a task uses in place of a free object (Z1's scoop), if any.
+
+    ``body_joints`` are the actuated joints outside the arms and end effectors (mobile base, trunk, torso, waist,
+    head, legs); the IK moves them too, except ``held_joints``, which it keeps at ``home``. For an embodiment
+    with a body-pose action, ``body_frame`` names the MJCF body that carries the main camera rigidly (F_u moves
+    with it: it may translate and turn about the vertical, not tilt); the controller moves it to the body-pose
+    target. ``table_near_edge`` is the world x of the table's near edge: robots standing on the floor need the
+    table to start close to them.
     """
 
     spec: EmbodimentSpec
@@ -54,6 +69,10 @@ class RobotModel:
     camera: str = "main"
     extra: str = ""
     tool_body: str = ""
+    body_joints: tuple[str, ...] = ()
+    held_joints: tuple[str, ...] = ()
+    body_frame: str = ""
+    table_near_edge: float = -0.15
 
     def effector(self, side: str) -> EndEffector:
         for ee in self.end_effectors:
@@ -63,10 +82,20 @@ class RobotModel:
 
     @property
     def actuated_joints(self) -> tuple[str, ...]:
-        out: list[str] = []
+        out: list[str] = list(self.body_joints)
         for ee in self.end_effectors:
             out += [*ee.arm_joints, *ee.ee_joints]
         return tuple(out)
+
+
+def coupling_xml(effectors: tuple[EndEffector, ...]) -> str:
+    """MJCF joint equalities for the coupled (passive) joints of ``effectors``."""
+    rows = [
+        f'<joint joint1="{follower}" joint2="{leader}" polycoef="{offset} {ratio} 0 0 0" solref="0.005 1"/>'
+        for ee in effectors
+        for follower, leader, ratio, offset in ee.coupled
+    ]
+    return f"<equality>{''.join(rows)}</equality>" if rows else ""
 
 
 def camera_mount_xml(pos: tuple[float, float, float], target: tuple[float, float, float], fovy: float = 70) -> str:

@@ -11,14 +11,14 @@ from lerobot_egox.envs.robot import TABLE_HEIGHT, RobotModel
 
 SUBSTEPS = 30  # physics steps per control step
 TIMESTEP = 1.0 / (layout.FPS * SUBSTEPS)
-TABLE_CENTER = (0.4, 0.0)
-TABLE_HALF = (0.55, 0.6)
+TABLE_FAR_EDGE = 0.95  # world x of the table's far edge; its near edge is the robot's `table_near_edge`
+TABLE_HALF_WIDTH = 0.6
 
 
 def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
     """MJCF of the world: floor, table, lights, the robot and the task's bodies."""
-    tx, ty = TABLE_CENTER
-    hx, hy = TABLE_HALF
+    tx, ty = (robot.table_near_edge + TABLE_FAR_EDGE) / 2, 0.0
+    hx, hy = (TABLE_FAR_EDGE - robot.table_near_edge) / 2, TABLE_HALF_WIDTH
     light = lighting or '<light pos="0.3 0.3 2.5" dir="0 -0.2 -1" diffuse="0.8 0.8 0.8"/>'
     return f"""<mujoco model="egox_{robot.spec.name}">
 <compiler angle="radian" autolimits="true"/>
