@@ -8,9 +8,13 @@ from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.experts.base import PRE_GRASP, SWEEP, Expert, face_yaw, yaw_of
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 
+HELD_HEIGHT = 0.05  # a block lifted less than this above its resting height after the lift was not grasped
+MAX_RETRIES = 2  # grasp attempts per block after the first
+
 
 class SortExpert(Expert):
-    """Pick each block top-down, carry it over its container, release it; one block per phase. A bimanual robot
+    """Pick each block top-down, carry it over its container, release it; one block per phase; a missed grasp
+    is tried again (:data:`MAX_RETRIES` times) from where the block lies then. A bimanual robot
     moves each block with the hand on the side of the block's way (:meth:`side_for`) and sends that hand home
     after the release, out of the other hand's way."""
 
@@ -18,6 +22,7 @@ class SortExpert(Expert):
         super().__init__(env, rng, side)
         self._todo = list(rng.permutation(len(env.task_obj.blocks)))
         self._holding = None
+        self._retries: dict[int, int] = {}
 
     @staticmethod
     def grasp_yaw(xy: np.ndarray, yaw: float, others: list[np.ndarray]) -> float:
@@ -43,8 +48,16 @@ class SortExpert(Expert):
         depth = self.ee.grasp_depth
         carry_z = TABLE_HEIGHT + depth + 0.13
         if self._holding is not None:
-            # Place: put the block itself (wherever it sits in the hand) over the container centre.
             block, self._holding = self._holding, None
+            if data.body(block.body).xpos[2] < TABLE_HEIGHT + block.half + HELD_HEIGHT:
+                # The grasp missed: open, and pick the block again from where it is now (a few times at most).
+                index = task.blocks.index(block)
+                self._retries[index] = self._retries.get(index, 0) + 1
+                if self._retries[index] <= MAX_RETRIES:
+                    self._todo.insert(0, index)
+                self.grip(0.0, steps=6)
+                return True
+            # Place: put the block itself (wherever it sits in the hand) over the container centre.
             offset = data.body(block.body).xpos[:2] - data.site(self.ee.ee_site).xpos[:2]
             target = data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]][:2] - offset
             self.move(np.array([*target, carry_z]) + self.jitter())
