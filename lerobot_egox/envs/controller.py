@@ -6,10 +6,9 @@ with mink on the robot-only kinematic model; hands and grippers follow keypoint 
 retargeting of their joints on the same model. Slots the embodiment does not have (its structural action mask)
 are ignored.
 
-Frames. For an embodiment with a body-pose action, the action's body pose is the target of F_u relative to F_u at
-the episode start, and its EE poses are targets in that target F_u (the frame the EE will be seen from once the
-body got there, as in recorded data where the action is the next frame's state). Without a body-pose action the
-EE targets are in the current F_u.
+Frames. EE pose targets are in the current F_u (as EE poses are in the state, and as the converters write the next
+frame's EE pose). For an embodiment with a body-pose action, the action's body pose is the target of F_u relative
+to F_u at the episode start.
 """
 
 from __future__ import annotations
@@ -87,8 +86,8 @@ class Controller:
         sizes = self.robot.spec.slot_sizes(layout.ACTION_KEY)
         tasks = [self.posture]
         if self.body_task is not None:
-            world_from_fu = world_from_fu0 @ geometry.transform_from_pose9(slots["body_pose"])
-            self.body_task.set_target(mink.SE3.from_matrix(world_from_fu @ self._fu_from_body))
+            world_from_body = world_from_fu0 @ geometry.transform_from_pose9(slots["body_pose"]) @ self._fu_from_body
+            self.body_task.set_target(mink.SE3.from_matrix(world_from_body))
             tasks.append(self.body_task)
         for ee in self.robot.end_effectors:
             name = f"{ee.side}_ee_pose"

@@ -3,7 +3,7 @@
 An expert plans world-frame key poses (position, rotation, grip in [0, 1]) for one end effector at a time, and
 for embodiments with a body-pose action also key poses of the body (the world pose of F_u), from the current
 object states. It interpolates between them with randomised timing and small random offsets and emits each
-step's targets as an EgoX action (body pose relative to F_u at the episode start, EE poses in the target F_u,
+step's targets as an EgoX action (body pose relative to F_u at the episode start, EE poses in the current F_u,
 EE link keypoints blended from the embodiment's open and closed postures), which the env's controller executes
 like any policy's action. End effectors that are not moving hold their last target.
 """
@@ -161,13 +161,9 @@ class Expert:
         off = layout.ACTION.offsets
         if self.has_body:
             pos, rot, _ = self._current[BODY]
-            world_fu = geometry.se3(rot, pos)
-            action[off["body_pose"]] = geometry.pose9_from_transform(
-                geometry.se3_inverse(self.env.world_from_fu0) @ world_fu
-            )
-        else:
-            world_fu = self.env.world_from_fu()
-        fu_from_world = geometry.se3_inverse(world_fu)
+            fu0_from_world = geometry.se3_inverse(self.env.world_from_fu0)
+            action[off["body_pose"]] = geometry.pose9_from_transform(fu0_from_world @ geometry.se3(rot, pos))
+        fu_from_world = geometry.se3_inverse(self.env.world_from_fu())
         for ee in self.env.robot.end_effectors:
             pos, rot, grip = self._current[ee.side]
             action[off[f"{ee.side}_ee_pose"]] = geometry.pose9_from_transform(fu_from_world @ geometry.se3(rot, pos))
