@@ -99,6 +99,9 @@ def build() -> RobotModel:
         actuators=actuators,
         end_effectors=(effector,),
         home=dict(HOME),
-        extra='<contact><exclude body1="z1_base" body2="link1"/><exclude body1="link1" body2="link2"/></contact>',
+        extra=(
+            '<contact><exclude body1="z1_base" body2="link1"/><exclude body1="link1" body2="link2"/>'
+            '<exclude body1="tool_scoop" body2="world"/></contact>'
+        ),
         tool_body="tool_scoop",
     )
