@@ -40,12 +40,13 @@ class ToolSortExpert(Expert):
     LIP_DEPTH = 0.004  # m, the lip below the table surface while sliding under (the tool ignores the table)
     PUSH_PAST = 0.03  # m, how far past the cube's centre the dish frame is pushed
     CARRY_PITCH = -0.8  # rad, tipped back while carrying: keeps the cube on the dish and the far containers reachable
-    CARRY_HEIGHT = 0.12  # m, dish frame above the table while carrying
+    CARRY_HEIGHT = 0.13  # m, dish frame above the table while carrying (over the ood distractor)
     DUMP_HEIGHT = 0.09  # m, dish frame above the table (and over the container centre) while rolling the cube out
     DUMP_ROLL = -2.6  # rad about the wrist axis: the open front then points about 55 degrees down
+    ROLL_SPEED = 0.7  # the roll's pace (as ``move`` speed): brisk, so that the cube drops out near the dish
     DUMP_OFFSET = (0.03, -0.035)  # m, dish frame from the container centre (along, left of the heading) ...
     REACH = 0.778  # m, ... as far as the dish reaches from the base axis, tipped back
-    MAX_HEADING = np.radians(55)  # the largest approach heading away from the base direction (reach)
+    MAX_HEADING = np.radians(95)  # the largest approach heading away from the base direction (reach)
     TRIES = 2
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
@@ -67,8 +68,10 @@ class ToolSortExpert(Expert):
             pos = data.body(block.body).xpos
             if i != exclude and not task.placed(model, data, block):
                 out.append((pos[:2].copy(), block.half * np.sqrt(2)))
+        grid = np.array([-1.0, 0.0, 1.0]) * CONTAINER_HALF
         for body in task.containers.values():
-            out.append((data.mocap_pos[model.body(body).mocapid[0]][:2].copy(), CONTAINER_HALF * 1.2))
+            centre = data.mocap_pos[model.body(body).mocapid[0]][:2]
+            out += [(centre + np.array([gx, gy]), 0.01) for gx in grid for gy in grid]  # corners, edges, centre
         if task.variant == "ood":
             out.append((data.mocap_pos[model.body("fix_distractor").mocapid[0]][:2].copy(), 0.025))
         return out
@@ -143,7 +146,11 @@ class ToolSortExpert(Expert):
                 return True
             self._phase = "pick"
         if self._phase == "check":
-            if not self._on_table(task.blocks[self._block]):
+            block = task.blocks[self._block]
+            if np.linalg.norm(self.env.data.body(block.body).cvel[3:]) > 0.02:
+                self.grip(0.0, steps=2)  # wait for the cube to settle
+                return True
+            if not self._on_table(block):
                 self._tries[self._block] = 0  # in (or on) its container: not to be scooped from there
             self._phase = "pick"
         choice = self._choose()
@@ -166,11 +173,12 @@ class ToolSortExpert(Expert):
         start[2] = low
         end = pos + d * (self.PUSH_PAST + self.rng.uniform(-0.005, 0.005))
         end[2] = low
-        self.move(start + UP * 0.07 + self.jitter(), push, speed=0.45)
+        self.move(start + UP * 0.09 + self.jitter(), push, speed=0.45)
         self.move(start, speed=0.25)
         self.move(end, speed=0.15)
         self.move(end + UP * 0.006, geometry.rot_z(heading) @ geometry.rot_y(-0.2), speed=0.08)
-        self.move(end + UP * 0.06, geometry.rot_z(heading) @ geometry.rot_y(-0.4), speed=0.2)
+        lifted = np.array([*end[:2], TABLE_HEIGHT + self.CARRY_HEIGHT])
+        self.move(lifted, geometry.rot_z(heading) @ geometry.rot_y(-0.4), speed=0.25)
 
     def _dump(self, block: sort.Block) -> None:
         """Carry the cube over its container, roll it out over the dish's front lip, lift the dish clear."""
@@ -187,10 +195,10 @@ class ToolSortExpert(Expert):
         over = np.array([*over_xy, TABLE_HEIGHT + self.DUMP_HEIGHT]) + self.jitter()
         self.move(over + UP * (self.CARRY_HEIGHT - self.DUMP_HEIGHT), carry, speed=0.35)
         self.move(over, speed=0.2)
-        self.move(over, dumped, speed=0.7)  # briskly: the cube drops out near the dish
+        self.move(over, dumped, speed=self.ROLL_SPEED)
         self.grip(0.0, steps=4)  # hold while the cube falls
         self.move(over + UP * 0.05, speed=0.2)
-        self.move(over + UP * 0.05, carry, speed=0.7)
+        self.move(over + UP * 0.05, carry, speed=self.ROLL_SPEED)
 
 
 def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
