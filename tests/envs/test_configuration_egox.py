@@ -29,7 +29,8 @@ def test_every_simulated_combination_is_registered():
                 assert EgoXEnvConfig(embodiment=emb, task=task, variant=variant).gym_id == gym_id(emb, task, variant)
 
 
-def test_unsimulated_pairs_raise():
+def test_unsimulated_pairs_raise(monkeypatch):
+    monkeypatch.setitem(SIMULATED, "z1", ("scoop",))  # every simulated embodiment has every task now
     with pytest.raises(ValueError, match="not simulated for z1"):
         EgoXEnvConfig(embodiment="z1", task="sort")
     with pytest.raises(ValueError, match="embodiment"):

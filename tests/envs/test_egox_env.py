@@ -101,6 +101,7 @@ def test_reset_is_deterministic_per_seed():
     assert not np.array_equal(qa, env.data.qpos)
 
 
-def test_unsimulated_pair_raises():
+def test_unsimulated_pair_raises(monkeypatch):
+    monkeypatch.setitem(SIMULATED, "z1", ("scoop",))  # every simulated embodiment has every task now
     with pytest.raises(ValueError, match="z1/sort is not simulated"):
         EgoXEnv("z1", "sort", "id")
