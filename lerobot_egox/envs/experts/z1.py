@@ -91,6 +91,20 @@ class ToolSortExpert(Expert):
             gap = min(gap, np.hypot(out_along, out_across) - radius)
         return gap
 
+    def _room_ahead(self, xy: np.ndarray, heading: float) -> float:
+        """How far ahead of a cube's centre (along ``heading``) the dish's front lip can go before it meets a
+        container (at most 0.2 m)."""
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        d = np.array([np.cos(heading), np.sin(heading)])
+        across = np.array([-d[1], d[0]]) * (DISH_HALF_WIDTH + 0.003)
+        lip = np.linspace(-1.0, 1.0, 5)[:, None] * across
+        centres = [data.mocap_pos[model.body(body).mocapid[0]][:2] for body in task.containers.values()]
+        for t in np.arange(0.0, 0.2, 0.002):
+            points = xy + d * t + lip
+            if any(np.any(np.all(np.abs(points - c) < CONTAINER_HALF + 0.003, axis=1)) for c in centres):
+                return float(t)
+        return 0.2
+
     def _choose(self) -> tuple[int, float] | None:
         """The next cube and approach heading: of the cubes left, the most clear approach (ties: farther cubes
         first, which clears the way for the cubes behind them)."""
@@ -171,7 +185,8 @@ class ToolSortExpert(Expert):
         low = TABLE_HEIGHT + DISH_HALF_LENGTH * np.sin(pitch) - self.LIP_DEPTH
         start = pos - d * (block.half + DISH_HALF_LENGTH + 0.025)
         start[2] = low
-        end = pos + d * (self.PUSH_PAST + self.rng.uniform(-0.005, 0.005))
+        room = self._room_ahead(pos[:2], heading) - DISH_HALF_LENGTH - 0.005  # the lip stops short of a container
+        end = pos + d * min(self.PUSH_PAST + self.rng.uniform(-0.005, 0.005), room)
         end[2] = low
         self.move(start + UP * 0.09 + self.jitter(), push, speed=0.45)
         self.move(start, speed=0.25)
