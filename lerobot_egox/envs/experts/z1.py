@@ -1,9 +1,10 @@
 """Z1 experts (its tool is the Scoop task's dish): the tool Scoop expert, and a spatula Sort expert.
 
-Sort with a dish: slide the dish, tipped slightly front-down with its lip just under the table surface, flat under
-a cube from one of its faces, so that the cube climbs onto the floor of the dish; lift it tipped back; carry it over
-its container and turn the last joint (the roll about the wrist axis) until the dish's open front points down and
-the cube slides out into the container; lift the dish clear.
+Sort with a dish: slide the dish, tipped slightly front-down with its lip 4 mm under the table surface (the tool
+does not collide with the table: a sharp lip), flat under a cube along one of its face normals, so that the cube
+climbs onto the floor of the dish; lift it tipped back; carry it beside its container and turn the last joint
+(a roll about the wrist axis) briskly, so that the cube drops over the dish's left wall into the container; lift
+the dish clear and turn it back.
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ class ToolSortExpert(Expert):
 
     Per cube, the dish approaches along one of the cube's face normals (within :data:`MAX_HEADING` of the direction
     away from the arm base, and clear of the other cubes, containers and the distractor), so that the cube meets
-    the dish's back wall square. A cube that is not on the dish after a scoop, or not in its container after a
-    dump, is tried again (at most :data:`TRIES` times in all).
+    the dish's back wall square; the push stops the dish's lip short of any container. A cube that is not on the
+    dish after a scoop, or left on the table after a dump, is tried again (at most :data:`TRIES` times in all).
     """
 
     PUSH_PITCH = 0.1  # rad, front down while sliding under a cube

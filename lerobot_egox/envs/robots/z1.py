@@ -3,7 +3,8 @@
 Joint axes z, y, y, y, z, x and offsets of the public Z1 model (+0.0585 z, +0.045 z, -0.35 x, (0.218, 0, 0.057),
 +0.07 x, +0.0492 x). The tool body ``tool_scoop`` is the Scoop task's dish, rigidly mounted below and ahead of the
 last link; its frame (dish floor bottom centre, x toward the open front) is the EE frame, and its front lip
-centre and corners are the EE link keypoints. No EE joints.
+centre and corners are the EE link keypoints. No EE joints. The tool does not collide with the table (the world
+body): its 3 mm square lip stands for a sharp one that can slide under a cube on the table (Sort).
 """
 
 from __future__ import annotations
