@@ -3,8 +3,8 @@
 Sort with a dish: slide the dish, tipped slightly front-down with its lip 4 mm under the table surface (the tool
 does not collide with the table: a sharp lip), flat under a cube along one of its face normals, so that the cube
 climbs onto the floor of the dish; lift it tipped back; carry it beside its container and turn the last joint
-(a roll about the wrist axis) briskly, so that the cube drops over the dish's left wall into the container; lift
-the dish clear and turn it back.
+(a roll about the wrist axis) briskly, until the dish faces down with its open front lowest, so that the cube
+drops out over the front lip into the container; lift the dish clear and turn it back.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ class ToolSortExpert(Expert):
     CARRY_PITCH = -0.8  # rad, tipped back while carrying: keeps the cube on the dish and the far containers reachable
     CARRY_HEIGHT = 0.13  # m, dish frame above the table while carrying (over the ood distractor)
     DUMP_HEIGHT = 0.09  # m, dish frame above the table (and over the container centre) while rolling the cube out
-    DUMP_ROLL = -2.6  # rad about the wrist axis: the open front then points about 55 degrees down
+    DUMP_ROLL = -2.6  # rad about the wrist axis: the dish then faces down, its open front (left corner) lowest
     ROLL_SPEED = 0.7  # the roll's pace (as ``move`` speed): brisk, so that the cube drops out near the dish
     DUMP_OFFSET = (0.03, -0.035)  # m, dish frame from the container centre (along, left of the heading) ...
     REACH = 0.778  # m, ... as far as the dish reaches from the base axis, tipped back
