@@ -10,6 +10,7 @@ mapping file says which columns are what and how to get end-effector poses (all 
       "fu_forward": [1, 0, 0],                      # its viewing axis (default [0, 0, -1] for cameras, else x)
       "robot_joints": {"columns": ["j1", "j2"], "model_joints": ["j1", "j2"]},
       "ee_joints": {"columns": ["grip"], "model_joints": [["finger_a", "finger_b"]], "scale": [0.05]},
+      "body_joints": {"columns": ["base_x", "base_y", "base_yaw"], "model_joints": ["x", "y", "yaw"]},
       "ee": {"right": {"frame": "site:ee", "keypoints": ["site:tip_a", "site:tip_b"]}},
       "action_source": "action",                    # or "next_state"
       "state_key": "observation.state", "action_key": "action", "task": null
@@ -19,6 +20,9 @@ mapping file says which columns are what and how to get end-effector poses (all 
 joint names; ``action_columns`` (default: the same names or indices in ``action``; ``null``: not commanded, the
 state value is used) picks the commanded values. Values are stored and fed to the model as ``value * scale +
 offset`` (defaults 1 and 0); a column can drive several model joints (mimic fingers) or none (``[]``).
+``body_joints`` (any number of columns, same form) drive model joints that are not EgoX joints, such as a mobile
+base's or a trunk's odometry modelled as joints: they only move the forward kinematics (F_u, so the body pose,
+and the EE poses), and are not stored.
 An ``ee`` side given as ``{"state_columns": [...], "action_columns": [...], "format": "pose9" | "xyz_quat"}``
 (quaternion w, x, y, z) is taken directly, already in F_u.
 
@@ -48,6 +52,7 @@ from lerobot_egox.embodiments import EmbodimentSpec, get_embodiment
 from lerobot_egox.errors import EgoXDataError
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
+BODY_JOINTS = "body_joints"  # the mapping group of model joints that only move the kinematics
 POSE_FORMATS = {"pose9": 9, "xyz_quat": 7}
 _MAPPING_KEYS = {
     "camera",
@@ -56,6 +61,7 @@ _MAPPING_KEYS = {
     "fu_forward",
     "robot_joints",
     "ee_joints",
+    "body_joints",
     "ee",
     "action_source",
     "state_key",
@@ -158,14 +164,17 @@ class RobotMapping:
             fu_frame=fu_frame,
             fu_forward=np.asarray(raw.get("fu_forward", default_forward), dtype=np.float64),
         )
-        for slot, expected in (("robot_joints", spec.joint_names), ("ee_joints", spec.ee_joint_names)):
+        groups = (("robot_joints", spec.joint_names), ("ee_joints", spec.ee_joint_names), (BODY_JOINTS, None))
+        for slot, expected in groups:
             group = raw.get(slot)
             if group is None:
                 if expected:
                     raise EgoXDataError(f"{spec.name} has {slot} {list(expected)}: map them", file=file, field=slot)
                 continue
             columns = group.get("columns", [])
-            if len(columns) != len(expected):
+            if expected is None and (not columns or len(group.get("model_joints", [])) != len(columns)):
+                raise EgoXDataError("columns and one model joint per column", file=file, field=slot)
+            if expected is not None and len(columns) != len(expected):
                 raise EgoXDataError(
                     f"{len(columns)} columns, but {spec.name} has {len(expected)}: {list(expected)}",
                     file=file,
@@ -336,7 +345,8 @@ def robot_frames(
     last = len(idx) - 1
     for k, image in enumerate(source.frames(episode, mapping.camera, idx, image_size, rows)):
         now = frames[k]
-        state_slots = {"body_pose": start @ now.world_from_fu, **_slots(spec, fu_from_world[k], now.ee), **now.joints}
+        joints = {name: values for name, values in now.joints.items() if name != BODY_JOINTS}
+        state_slots = {"body_pose": start @ now.world_from_fu, **_slots(spec, fu_from_world[k], now.ee), **joints}
         if mapping.action_source == "action":
             targets = {"body_pose": start @ now.target_world_from_fu, **_slots(spec, fu_from_world[k], now.target_ee)}
         elif k < last:

@@ -17,9 +17,12 @@ MAPPINGS = sorted((Path(__file__).parents[2] / "lerobot_egox" / "dataset_convert
 FRAMES = 10
 
 
+MAPPED_SLOTS = ("robot_joints", "ee_joints", "body_joints")
+
+
 def source_features(mapping: dict) -> dict:
     """Features of a joint-space dataset whose columns are named as the mapping expects."""
-    names = [c for slot in ("robot_joints", "ee_joints") for c in mapping.get(slot, {}).get("columns", [])]
+    names = [c for slot in MAPPED_SLOTS for c in mapping.get(slot, {}).get("columns", [])]
     vector = {"dtype": "float32", "shape": (len(names),), "names": names}
     image = {"dtype": "video", "shape": (64, 64, 3), "names": ["height", "width", "channels"]}
     return {"observation.state": vector, "action": dict(vector), mapping["camera"]: image}
@@ -52,7 +55,7 @@ def test_mapping_matches_the_simulator_state(tmp_path: Path, path: Path):
     raw = json.loads(path.read_text())
     env = EgoXEnv(embodiment=embodiment, task=SIMULATED[embodiment][0], obs_type="agent_pos")
     env.reset(seed=0)
-    columns = [c for slot in ("robot_joints", "ee_joints") for c in raw.get(slot, {}).get("columns", [])]
+    columns = [c for slot in MAPPED_SLOTS for c in raw.get(slot, {}).get("columns", [])]
     addresses = [model_qadr(env.model, j) for j in columns]
     features = source_features(raw)
     dataset = LeRobotDataset.create(
@@ -60,9 +63,10 @@ def test_mapping_matches_the_simulator_state(tmp_path: Path, path: Path):
     )
     rng = np.random.default_rng(0)
     expected = []
-    for _ in range(FRAMES):
+    for frame in range(FRAMES):
         q = env.data.qpos.copy()
-        q[addresses] += rng.uniform(-0.3, 0.3, len(addresses))
+        if frame:  # the first frame is the reset state, where F_u is the env's episode-start F_u
+            q[addresses] += rng.uniform(-0.3, 0.3, len(addresses))
         env.data.qpos[:] = q
         mujoco.mj_forward(env.model, env.data)
         expected.append(env.egox_state())
