@@ -9,21 +9,28 @@ the gripper leaned forward about its closing axis, so grasps are top-down and ca
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from lerobot_egox import geometry
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import BODY, PRE_GRASP, Expert, face_yaw, yaw_of
+from lerobot_egox.envs.experts.base import BODY, SPEED, Expert, KeyPose, face_yaw, yaw_of
 from lerobot_egox.envs.experts.scoop import ScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
+from lerobot_egox.envs.sort import CONTAINER_INNER, Block
 
 SHOULDER_MAX_X = 0.17  # world x the front hips (and feet) never pass: objects start at x 0.225 at the nearest
-WALK_SPEED = 0.25  # m/s of the trunk
+WALK_SPEED = 0.3  # m/s of the trunk
 GRASP_REACH = 0.22  # gripper ahead of the front-right thigh joint when grasping a block ...
 PLACE_REACH = 0.36  # ... and when releasing one over a container (leaned forward)
 CARRY_LEAN = 0.5  # rad the gripper leans forward about its closing axis while carrying ...
 PLACE_LEAN = 0.8  # ... and while releasing
+JAW_GAP = 0.01  # while approaching a block each jaw stands this far off its face ...
+JAW_REACH = 0.02  # ... and its outer side reaches this far beyond the face; a jaw's half width across
+JAW_HALF_WIDTH = 0.012
+RETRIES = 2  # grasps tried again per block when it did not come up with the gripper
 
 
 def leaned(rot: np.ndarray, lean: float) -> np.ndarray:
@@ -31,9 +38,18 @@ def leaned(rot: np.ndarray, lean: float) -> np.ndarray:
     return geometry.rot_y(-lean) @ rot
 
 
+@dataclass
+class WalkKey(KeyPose):
+    """A body key pose with the pose and grip the active end effector reaches, moving in the trunk's frame, by the
+    time the trunk gets there (the other end effectors keep their poses relative to the trunk)."""
+
+    hand: tuple[np.ndarray, np.ndarray, float] | None = None
+    hand_side: str = ""
+
+
 class Walker(Expert):
-    """Body key poses given as the front-right thigh joint's position on the ground plan; idle end effectors are
-    carried with the trunk while it walks."""
+    """Trunk key poses given by the front-right thigh joint's position on the table plan, and end effectors that
+    move in the trunk's frame while it walks."""
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
         super().__init__(env, rng, side)
@@ -46,69 +62,170 @@ class Walker(Expert):
         shoulder = hip.xpos + hip.xmat.reshape(3, 3) @ np.array([0.0, -0.08, 0.0])
         self._shoulder = geometry.transform_points(trunk_from_world, shoulder[None])[0]
         self._trunk_z = float(trunk.xpos[2])
-        self._body_seen = self._current[BODY]
 
-    def walk(self, shoulder_xy, yaw: float = 0.0, speed: float = WALK_SPEED) -> None:
+    def walk(self, shoulder_xy, yaw: float = 0.0, hand=None, speed: float = WALK_SPEED) -> None:
         """Queue a trunk pose that puts the front-right thigh joint over ``shoulder_xy`` (x capped at
-        :data:`SHOULDER_MAX_X`), the trunk turned ``yaw``."""
+        :data:`SHOULDER_MAX_X`), the trunk turned ``yaw``; the active end effector reaches the world pose ``hand``
+        ``(pos, rot, grip)`` meanwhile (default: it keeps its pose relative to the trunk)."""
         x, y = min(float(shoulder_xy[0]), SHOULDER_MAX_X), float(shoulder_xy[1])
         rot = geometry.rot_z(yaw)
         pos = np.array([x, y, 0.0]) - rot @ np.array([*self._shoulder[:2], 0.0])
-        world_trunk = geometry.se3(rot, np.array([pos[0], pos[1], self._trunk_z]))
-        world_fu = world_trunk @ self._trunk_from_fu
-        self.move_body(world_fu[:3, 3], yaw, speed=speed)
+        world_fu = geometry.se3(rot, np.array([pos[0], pos[1], self._trunk_z])) @ self._trunk_from_fu
+        body, ee = self._last(BODY), self._last()
+        if hand is None:
+            carried = world_fu @ geometry.se3_inverse(geometry.se3(body.rot, body.pos)) @ geometry.se3(ee.rot, ee.pos)
+            hand = (carried[:3, 3], carried[:3, :3], ee.grip)
+        hand = (np.asarray(hand[0], dtype=float), hand[1], float(hand[2]))
+        steps = max(self._steps(body, world_fu[:3, 3], world_fu[:3, :3], speed), self._steps(ee, *hand[:2], SPEED))
+        self._queue.append(WalkKey(world_fu[:3, 3], world_fu[:3, :3], 0.0, steps, BODY, hand, self.side))
 
     def walk_yaw(self) -> float:
         return float(self.rng.uniform(-0.02, 0.02))
 
-    def action(self) -> np.ndarray:
-        body = self._current[BODY]
-        if body is not self._body_seen:  # the trunk moved this step: carry the end effectors with it
-            (pos, rot, _), (pos0, rot0, _) = body, self._body_seen
-            delta = geometry.se3(rot, pos) @ geometry.se3_inverse(geometry.se3(rot0, pos0))
-            for ee in self.env.robot.end_effectors:
-                ee_pos, ee_rot, grip = self._current[ee.side]
-                moved = delta @ geometry.se3(ee_rot, ee_pos)
-                self._current[ee.side] = (moved[:3, 3], moved[:3, :3], grip)
-            self._body_seen = body
-        return super().action()
+    def _last(self, side: str | None = None) -> KeyPose:
+        side = side or self.side
+        for key in reversed(self._queue):
+            if key.side == side:
+                return key
+            if isinstance(key, WalkKey) and key.hand_side == side:
+                return KeyPose(*key.hand, 0, side)
+        pos, rot, grip = self._current[side]
+        return KeyPose(pos, rot, grip, 0, side)
+
+    def act(self) -> np.ndarray:
+        """The next EgoX action (:meth:`Expert.act`, with the end effectors moving in the trunk's frame during a
+        walk)."""
+        self.steps += 1
+        if not self._segment:
+            if not self._queue and not self.done and not self.plan():
+                self.done = True
+                self.move(*self._home[self.side], grip=0.0)
+            if self._queue:
+                self._segment = self._interpolate(self._queue.popleft())
+        if self._segment:
+            for side, pos, rot, grip in self._segment.pop(0):
+                self._current[side] = (pos, rot, grip)
+        return self.action()
+
+    def _interpolate(self, key: KeyPose) -> list:
+        """Per step, the (side, pos, rot, grip) targets that change."""
+        pos0, rot0, grip0 = self._current[key.side]
+        start = geometry.se3(rot0, pos0)
+        moving = {}
+        if isinstance(key, WalkKey):
+            fu_from_world0 = geometry.se3_inverse(start)
+            fu_from_world1 = geometry.se3_inverse(geometry.se3(key.rot, key.pos))
+            for side, (pos, rot, grip) in self._current.items():
+                if side == BODY:
+                    continue
+                local = fu_from_world0 @ geometry.se3(rot, pos)
+                end = local if side != key.hand_side else fu_from_world1 @ geometry.se3(key.hand[1], key.hand[0])
+                moving[side] = (local, end, grip, key.hand[2] if side == key.hand_side else grip)
+        out = []
+        for k in range(1, key.steps + 1):
+            a = k / key.steps
+            a = a * a * (3 - 2 * a)  # smooth start and stop
+            pos, rot = pos0 + (key.pos - pos0) * a, geometry.slerp(rot0, key.rot, a)
+            row = [(key.side, pos, rot, grip0 + (key.grip - grip0) * a)]
+            world_fu = geometry.se3(rot, pos)
+            for side, (local0, local1, g0, g1) in moving.items():
+                shift = local0[:3, 3] + (local1[:3, 3] - local0[:3, 3]) * a
+                local = geometry.se3(geometry.slerp(local0[:3, :3], local1[:3, :3], a), shift)
+                world = world_fu @ local
+                row.append((side, world[:3, 3], world[:3, :3], g0 + (g1 - g0) * a))
+            out.append(row)
+        return out
 
 
 class LocoManSortExpert(Walker, SortExpert):
     """Sort: walk behind the block, pick it top-down, walk behind its container, lean forward and release."""
+
+    def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
+        super().__init__(env, rng, side)
+        self._tries: dict[int, int] = {}
+
+    def _lifted(self, block: Block) -> bool:
+        return bool(self.env.data.body(block.body).xpos[2] > TABLE_HEIGHT + block.half + 0.03)
+
+    def obstacles(self, block: Block) -> np.ndarray:
+        """Points (n, 2) on the outlines of everything on the table but ``block``: the other blocks, the
+        container walls and the distractor."""
+        task, data, model = self.env.task_obj, self.env.data, self.env.model
+        square = np.array([[u, v] for u in np.linspace(-1, 1, 5) for v in (-1, 1)])
+        square = np.vstack([square, square[:, ::-1]])
+        points = []
+        for other in task.blocks:
+            if other is not block:
+                body = data.body(other.body)
+                points.append(body.xpos[:2] + other.half * square @ body.xmat.reshape(3, 3)[:2, :2].T)
+        for name in task.containers.values():
+            centre = data.mocap_pos[model.body(name).mocapid[0]][:2]
+            points.append(centre + (CONTAINER_INNER + 0.003) * np.vstack([square, 0.5 * square]))
+        if "fix_distractor" in [model.body(i).name for i in range(model.nbody)]:
+            angles = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+            centre = data.mocap_pos[model.body("fix_distractor").mocapid[0]][:2]
+            points.append(centre + 0.025 * np.stack([np.cos(angles), np.sin(angles)], axis=1))
+        return np.vstack(points)
+
+    def clear_yaw(self, xy: np.ndarray, yaw: float, block: Block) -> float:
+        """Of the four face-aligned yaws, the one whose open jaws stay furthest from every other object (the
+        smallest yaw unless another is clearly better)."""
+        rel = self.obstacles(block) - xy
+        best, best_yaw = -1.0, yaw
+        for candidate in sorted((yaw + k * np.pi / 2 for k in (-2, -1, 0, 1)), key=abs):
+            along = np.abs(rel @ [np.cos(candidate), np.sin(candidate)])
+            across = np.abs(rel @ [-np.sin(candidate), np.cos(candidate)])
+            gap_along = np.maximum(np.maximum(block.half - along, along - block.half - JAW_REACH), 0.0)
+            clearance = float(np.min(np.hypot(gap_along, np.maximum(across - JAW_HALF_WIDTH, 0.0))))
+            if clearance > best + 0.005:
+                best, best_yaw = clearance, candidate
+        return float(best_yaw)
 
     def plan(self) -> bool:
         task = self.env.task_obj
         data, model = self.env.data, self.env.model
         depth = self.ee.grasp_depth
         carry_z = TABLE_HEIGHT + depth + 0.12
+        if self._holding is not None and not self._lifted(self._holding):
+            self._todo.insert(0, task.blocks.index(self._holding))  # missed it: pick it again from where it lies
+            self._holding = None
         if self._holding is not None:
+            # Place: walk behind the container while bringing the block (where it sits in the gripper) over its
+            # near half, leaned forward; open there (the block drops a few centimetres into the container).
             block, self._holding = self._holding, None
             centre = data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]][:2]
-            goal = centre + np.array([-0.015, 0.0])
-            self.walk(goal + np.array([-PLACE_REACH + self.rng.uniform(-0.01, 0.01), self.rng.uniform(-0.01, 0.01)]))
+            goal = centre + np.array([-0.015, 0.0]) + self.rng.uniform(-0.005, 0.005, 2)
             rot = leaned(self._grasp_rot, PLACE_LEAN)
-            # The block's offset from the gripper once leaned: the pad centre sits `depth` along the approach.
-            offset = rot[:2, 2] * depth
-            self.move(np.array([*(goal - offset), carry_z]) + self.jitter(), rot)
-            self.move([*(goal - offset), carry_z - 0.04], speed=0.15)
+            offset = data.body(block.body).xpos - data.site(self.ee.ee_site).xpos
+            in_hand = data.site(self.ee.ee_site).xmat.reshape(3, 3).T @ offset
+            target = np.array([*goal, carry_z]) - rot @ in_hand
+            target[2] = carry_z
+            shoulder = goal + np.array([-PLACE_REACH + self.rng.uniform(-0.01, 0.01), self.rng.uniform(-0.01, 0.01)])
+            self.walk(shoulder, self.walk_yaw(), hand=(target, rot, 1.0))
             self.grip(0.0, steps=6)
-            self.move([*(goal - offset), carry_z], speed=0.2)
             return True
         if not self._todo:
             return False
-        block = task.blocks[self._todo.pop(0)]
+        # Next: the block nearest (across the table) to where the gripper is, so that the trunk walks little.
+        hand_y = self._last().pos[1]
+        self._todo.sort(key=lambda i: abs(data.body(task.blocks[i].body).xpos[1] - hand_y) + self.rng.uniform(0, 0.05))
+        index = self._todo.pop(0)
+        block = task.blocks[index]
+        self._tries[index] = self._tries.get(index, 0) + 1
+        if self._tries[index] > 1 + RETRIES:
+            return bool(self._todo) and self.plan()
         pos = data.body(block.body).xpos.copy()
-        others = [data.body(b.body).xpos[:2] for b in task.blocks if b is not block]
-        yaw = self.grasp_yaw(pos[:2], face_yaw(yaw_of(data.body(block.body).xmat.reshape(3, 3))), others)
-        reach = GRASP_REACH + self.rng.uniform(-0.01, 0.01)
-        self.walk(pos[:2] + np.array([-reach, self.rng.uniform(-0.015, 0.015)]), self.walk_yaw())
+        yaw = self.clear_yaw(pos[:2], face_yaw(yaw_of(data.body(block.body).xmat.reshape(3, 3))), block)
         self._grasp_rot = self.palm_down(yaw)
         grasp_z = max(pos[2] + depth, TABLE_HEIGHT + depth + 0.017)
-        self.move(np.array([*pos[:2], grasp_z + 0.05]) + self.jitter(), self._grasp_rot, PRE_GRASP)
+        above = np.array([*pos[:2], grasp_z + 0.05]) + self.jitter()
+        reach = GRASP_REACH + self.rng.uniform(-0.01, 0.01)
+        shoulder = pos[:2] + np.array([-reach, self.rng.uniform(-0.015, 0.015)])
+        pre_grasp = 1.0 - (block.half + JAW_GAP) / self.ee.open_posture[0]
+        self.walk(shoulder, self.walk_yaw(), hand=(above, self._grasp_rot, pre_grasp))
         self.move(np.array([*pos[:2], grasp_z]) + self.jitter(0.002), speed=0.2)
         self.grip(1.0, steps=8)
-        self.move([*pos[:2], carry_z], leaned(self._grasp_rot, CARRY_LEAN), speed=0.2)
+        self.move([*pos[:2], carry_z], leaned(self._grasp_rot, CARRY_LEAN), speed=0.25)
         self._holding = block
         return True
 
