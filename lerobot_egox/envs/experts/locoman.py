@@ -2,7 +2,7 @@
 lifted front-right leg picks and places with its gripper.
 
 The trunk keeps its height and stays behind the work area: its front feet (right below the front hips) never go
-past :data:`SHOULDER_MAX_X`, so the standing legs cannot touch an object. While the trunk walks, the leg keeps its
+past :attr:`SHOULDER_MAX_X`, so the standing legs cannot touch an object. While the trunk walks, the leg keeps its
 pose relative to the trunk (its world target is carried along). Reaching far ahead with the leg works best with
 the gripper leaned forward about its closing axis, so grasps are top-down and carrying and placing lean it.
 """
@@ -14,14 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from lerobot_egox import geometry
+from lerobot_egox.envs import scoop
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import BODY, SPEED, Expert, KeyPose, face_yaw, yaw_of
-from lerobot_egox.envs.experts.scoop import ScoopExpert
+from lerobot_egox.envs.experts.base import BODY, SCOOP_MARGIN, SPEED, UP, Expert, KeyPose, face_yaw, yaw_of
+from lerobot_egox.envs.experts.scoop import ScoopExpert, ToolScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.sort import CONTAINER_INNER, Block
 
-SHOULDER_MAX_X = 0.17  # world x the front hips (and feet) never pass: objects start at x 0.225 at the nearest
 WALK_SPEED = 0.3  # m/s of the trunk
 GRASP_REACH = 0.22  # gripper ahead of the front-right thigh joint when grasping a block ...
 PLACE_REACH = 0.36  # ... and when releasing one over a container (leaned forward)
@@ -51,6 +51,8 @@ class Walker(Expert):
     """Trunk key poses given by the front-right thigh joint's position on the table plan, and end effectors that
     move in the trunk's frame while it walks."""
 
+    SHOULDER_MAX_X = 0.17  # world x the front hips (and the feet below them) never pass: Sort blocks from 0.225
+
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
         super().__init__(env, rng, side)
         data = env.data
@@ -65,9 +67,9 @@ class Walker(Expert):
 
     def walk(self, shoulder_xy, yaw: float = 0.0, hand=None, speed: float = WALK_SPEED) -> None:
         """Queue a trunk pose that puts the front-right thigh joint over ``shoulder_xy`` (x capped at
-        :data:`SHOULDER_MAX_X`), the trunk turned ``yaw``; the active end effector reaches the world pose ``hand``
+        :attr:`SHOULDER_MAX_X`), the trunk turned ``yaw``; the active end effector reaches the world pose ``hand``
         ``(pos, rot, grip)`` meanwhile (default: it keeps its pose relative to the trunk)."""
-        x, y = min(float(shoulder_xy[0]), SHOULDER_MAX_X), float(shoulder_xy[1])
+        x, y = min(float(shoulder_xy[0]), self.SHOULDER_MAX_X), float(shoulder_xy[1])
         rot = geometry.rot_z(yaw)
         pos = np.array([x, y, 0.0]) - rot @ np.array([*self._shoulder[:2], 0.0])
         world_fu = geometry.se3(rot, np.array([pos[0], pos[1], self._trunk_z])) @ self._trunk_from_fu
@@ -98,8 +100,9 @@ class Walker(Expert):
         self.steps += 1
         if not self._segment:
             if not self._queue and not self.done and not self.plan():
-                self.done = True
-                self.move(*self._home[self.side], grip=0.0)
+                self.done = True  # back to the start: the trunk walks home while the gripper opens at its home
+                body = self._home[BODY]
+                self._queue.append(WalkKey(*body, 0.0, 30, BODY, (*self._home[self.side], 0.0), self.side))
             if self._queue:
                 self._segment = self._interpolate(self._queue.popleft())
         if self._segment:
@@ -231,8 +234,83 @@ class LocoManSortExpert(Walker, SortExpert):
 
 
 class LocoManScoopExpert(Walker, ScoopExpert):
-    """Scoop: walk behind the handle and grasp it; walk behind each lane before its pass and behind the bin before
-    pouring; walk back behind the ledge to return the scoop."""
+    """Scoop: walk behind the handle while reaching over it, grasp it; walk behind each lane while bringing the dish
+    over the near wall; walk behind the bin while lifting the dish over it; walk back behind the ledge to put the
+    scoop down (:class:`ScoopExpert` otherwise)."""
+
+    SHOULDER_MAX_X = 0.23  # the litter box's near wall is at x 0.284 at the nearest
+    LANES = (0.0,)  # one planned pass along the middle; extra passes along the fullest lane while short
+    HANDLE_REACH = 0.14  # the gripper ahead of the front-right thigh joint at the handle ...
+    DRAG_REACH = 0.12  # ... at the start of a drag (the dish is further ahead) ...
+    POUR_REACH = 0.1  # ... and pouring over the bin
+    POUR_HEIGHT = 0.03  # the scoop frame above the bin's rim while pouring
+    DRAG_CLEARANCE = -0.004  # the lip is planned into the floor: the dish gives way a little in the gripper
+    TIP_RISE = 0.028  # the dish rises this much while it tips back at the far wall: its back edge stays off the floor
+    TIP_BACK = ToolScoopExpert.TIP_BACK  # a gripper holds the scoop stiffly: tip back far and slowly, like a tool
+    LANE_RANGE, LANE_STEPS = 0.03, 13  # the dish (half width 3.65 cm) stays clear of the box's side walls
+    _extra_lane = ToolScoopExpert._extra_lane  # extra passes along the fullest lane
+
+    def _scoop_hand(self, pos, pitch: float) -> tuple[np.ndarray, np.ndarray]:
+        """The gripper pose that puts the scoop frame at ``pos`` with the dish pitched ``pitch`` (front down)."""
+        world_palm = geometry.se3(geometry.rot_y(pitch), np.asarray(pos, dtype=float)) @ self._scoop_from_palm
+        return world_palm[:3, 3], world_palm[:3, :3]
+
+    def _walk_scoop(self, pos, pitch: float, reach: float, shoulder_at: np.ndarray | None = None) -> None:
+        """Walk to put the front-right thigh joint ``reach`` behind the gripper pose of the scoop pose (``pos``,
+        ``pitch``), or behind ``shoulder_at``, while the gripper brings the scoop there."""
+        hand_pos, hand_rot = self._scoop_hand(pos, pitch)
+        ahead = hand_pos if shoulder_at is None else shoulder_at
+        offset = np.array([-reach + self.rng.uniform(-0.01, 0.01), self.rng.uniform(-0.01, 0.01)])
+        self.walk(ahead[:2] + offset, self.walk_yaw(), hand=(hand_pos, hand_rot, self._last().grip))
+
+    def plan(self) -> bool:
+        if self._phase == "grasp":
+            depth = self.ee.grasp_depth
+            scoop_pose = self._scoop()
+            grip = geometry.transform_points(scoop_pose, np.array([[scoop.GRIP_X, 0.0, scoop.GRIP_Z]]))[0]
+            rot = self.palm_down(yaw_of(scoop_pose[:3, :3]) + np.pi / 2)  # jaws across the handle
+            above = grip + UP * (depth + 0.04) + self.jitter()
+            shoulder = grip[:2] + np.array([-self.HANDLE_REACH + self.rng.uniform(-0.01, 0.01), 0.0])
+            self.walk(shoulder, self.walk_yaw(), hand=(above, rot, 0.0))
+            self.move(grip + UP * depth + self.jitter(0.002), speed=0.2)
+            self.grip(1.0, steps=10)
+            self.move(grip + UP * (depth + 0.07), speed=0.15)
+            self._phase = "grasped"
+            return True
+        if self._phase == "return":
+            task, model, data = self.env.task_obj, self.env.model, self.env.data
+            short = task.in_bin(model, data).mean() < SCOOP_MARGIN * task.success_fraction
+            if not (short and self.steps < self.EXTRA_PASS_BEFORE):
+                self._walk_scoop(task.rest_pose(model, data) + UP * 0.06, 0.0, self.HANDLE_REACH)
+                self._phase = "lower"
+                return True
+        return super().plan()
+
+    def _scoop_pass(self, lane: float) -> None:
+        """:meth:`ScoopExpert._scoop_pass`, walking behind the lane first and behind the bin before pouring."""
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        self._measure_grasp()  # the scoop may have turned in the gripper during the last pass
+        box = task.box_pos(model, data)
+        floor = box[2] + scoop.BOX_WALL
+        dx = scoop.DISH[0]
+        lip_pitch = 0.12 + self.rng.uniform(-0.03, 0.03)
+        start_x = box[0] - scoop.BOX_INNER[0] + dx + 0.008
+        end_x = box[0] + scoop.BOX_INNER[0] - dx - 0.012
+        y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
+        low = floor + dx * np.sin(lip_pitch) + self.DRAG_CLEARANCE
+        top = box[2] + scoop.BOX_HEIGHT
+        self._walk_scoop([start_x, y, top + 0.05], lip_pitch, self.DRAG_REACH)
+        self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
+        self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
+        tip_pitch, tip_speed = self.TIP_BACK
+        self._move_scoop([end_x, y, low + self.TIP_RISE], tip_pitch, speed=tip_speed)
+        self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
+        bin_pos = task.bin_pos(model, data)
+        over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + self.POUR_HEIGHT]
+        pour = 0.9 + self.rng.uniform(-0.1, 0.1)
+        self._walk_scoop(over, -0.4, self.POUR_REACH, shoulder_at=self._scoop_hand(over, pour)[0])
+        self._move_scoop(over, pour, speed=0.2)
+        self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2)
 
 
 def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:

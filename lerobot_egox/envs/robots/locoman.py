@@ -30,23 +30,23 @@ FOOT_RADIUS = 0.023
 TRUNK_HALF = (0.1881, 0.0467, 0.057)
 LEG_RANGES = {"hip": (-0.863, 0.863), "thigh": (-0.686, 4.501), "calf": (-2.818, -0.888)}
 LEG_AXES = {"hip": "1 0 0", "thigh": "0 1 0", "calf": "0 1 0"}
-MANIP_RANGES = {"manip_pitch": (-3.1, 3.1), "manip_roll": (-2.6, 2.6), "manip_yaw": (-3.1, 3.1)}
+MANIP_RANGES = {"manip_pitch": (-1.6, 4.2), "manip_roll": (-2.6, 2.6), "manip_yaw": (-3.1, 3.1)}
 MANIP_AXES = {"manip_pitch": "0 1 0", "manip_roll": "1 0 0", "manip_yaw": "0 0 1"}
 MANIP_MOUNT = (0.0177, -0.033, 0.031)  # manipulator pitch joint from the front-right foot
 MANIP_LINKS = (0.0531, 0.086)  # pitch -> roll -> yaw, along the calf
-STAND = {"hip": 0.0, "thigh": 0.7, "calf": -1.4}  # a tall standing posture: the foot right below the hip
+STAND = {"hip": 0.0, "thigh": 0.5, "calf": -1.0}  # a tall standing posture: the foot right below the hip
 TRUNK_HEIGHT = 2 * SEGMENT * math.cos(STAND["thigh"]) + FOOT_RADIUS  # trunk centre above the table, feet on it
 TRUNK_POS = (-0.05, 0.1, TABLE_HEIGHT + TRUNK_HEIGHT)  # trunk centre at home (world)
 TRUNK_JOINTS = ("trunk_x", "trunk_y", "trunk_z", "trunk_yaw")
 CAMERA_POS = (0.2785, 0.0125, 0.0167)  # the Go1 front camera on the trunk ...
 CAMERA_TARGET = (0.62, 0.0125, -0.34)  # ... pitched down at the work area
-# Front-right leg lifted as the arm: gripper 0.18 m ahead of the thigh joint, 0.15 m above the table, facing down.
+# Front-right leg lifted as the arm: gripper 0.16 m ahead of the thigh joint, 0.15 m above the table, facing down.
 ARM_HOME = {
-    "FR_hip": 0.4,
-    "FR_thigh": -0.63,
-    "FR_calf": -2.11,
-    "manip_pitch": 2.74,
-    "manip_roll": -0.4,
+    "FR_hip": 0.33,
+    "FR_thigh": -0.29,
+    "FR_calf": -2.18,
+    "manip_pitch": 2.46,
+    "manip_roll": -0.33,
     "manip_yaw": 0.0,
 }
 GRIPPER = GripperSize(
@@ -55,9 +55,10 @@ GRIPPER = GripperSize(
     finger_half_width=0.012,
     max_opening=0.034,
     palm_half=(0.045, 0.02, 0.012),
-    force=30.0,
+    force=100.0,
 )
 PREFIX = "right_"
+GRIPPER_KP = 6000.0  # stiff enough that a closed grip squeezes with the force limit on anything over 1 cm
 LEG_RGBA = "0.2 0.2 0.22 1"
 BODY_RGBA = "0.75 0.75 0.78 1"
 
@@ -153,7 +154,7 @@ def build() -> RobotModel:
         f'<position name="{j}" joint="{j}" kp="2000" dampratio="1" ctrlrange="{lo} {hi}"/>'
         for j, (lo, hi) in ranges.items()
     ]
-    servos.append(parallel_gripper.actuator_xml(PREFIX, GRIPPER))
+    servos.append(parallel_gripper.actuator_xml(PREFIX, GRIPPER, kp=GRIPPER_KP))
     home = {j: STAND[j.split("_")[1]] for j in standing} | ARM_HOME | {lead: opened[0]}
     excludes = "".join(
         f'<exclude body1="{body}" body2="world"/>' for leg in LEGS[1:] for body in (f"{leg}_thigh", f"{leg}_calf")
