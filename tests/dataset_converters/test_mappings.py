@@ -67,6 +67,9 @@ def test_mapping_matches_the_simulator_state(tmp_path: Path, path: Path):
         q = env.data.qpos.copy()
         if frame:  # the first frame is the reset state, where F_u is the env's episode-start F_u
             q[addresses] += rng.uniform(-0.3, 0.3, len(addresses))
+        for ee in env.robot.end_effectors:  # passive joints follow their leaders, as the joint equalities hold them
+            for follower, leader, ratio, offset in ee.coupled:
+                q[model_qadr(env.model, follower)] = offset + ratio * q[model_qadr(env.model, leader)]
         env.data.qpos[:] = q
         mujoco.mj_forward(env.model, env.data)
         expected.append(env.egox_state())

@@ -39,7 +39,7 @@ TRUNK_HEIGHT = 2 * SEGMENT * math.cos(STAND["thigh"]) + FOOT_RADIUS  # trunk cen
 TRUNK_POS = (-0.05, 0.1, TABLE_HEIGHT + TRUNK_HEIGHT)  # trunk centre at home (world)
 TRUNK_JOINTS = ("trunk_x", "trunk_y", "trunk_z", "trunk_yaw")
 CAMERA_POS = (0.2785, 0.0125, 0.0167)  # the Go1 front camera on the trunk ...
-CAMERA_TARGET = (0.62, 0.0125, -0.34)  # ... pitched down at the work area
+CAMERA_TARGET = (0.56, 0.0125, -0.4)  # ... pitched down (55 degrees) at the work area
 # Front-right leg lifted as the arm: gripper 0.16 m ahead of the thigh joint, 0.15 m above the table, facing down.
 ARM_HOME = {
     "FR_hip": 0.33,
