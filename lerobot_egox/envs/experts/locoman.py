@@ -239,7 +239,8 @@ class LocoManScoopExpert(Walker, ScoopExpert):
     scoop down (:class:`ScoopExpert` otherwise)."""
 
     SHOULDER_MAX_X = 0.23  # the litter box's near wall is at x 0.284 at the nearest
-    LANES = (0.0,)  # one planned pass along the middle; extra passes along the fullest lane while short
+    LANES = (0.0,)  # one planned pass along the middle; extra passes along the fullest lane while short of the
+    LAST_PASS_BEFORE = 290  # margin (:class:`ScoopExpert`), or later, up to this step, while short of success
     HANDLE_REACH = 0.14  # the gripper ahead of the front-right thigh joint at the handle ...
     DRAG_REACH = 0.12  # ... at the start of a drag (the dish is further ahead) ...
     POUR_REACH = 0.1  # ... and pouring over the bin
@@ -279,8 +280,12 @@ class LocoManScoopExpert(Walker, ScoopExpert):
             return True
         if self._phase == "return":
             task, model, data = self.env.task_obj, self.env.model, self.env.data
-            short = task.in_bin(model, data).mean() < SCOOP_MARGIN * task.success_fraction
-            if not (short and self.steps < self.EXTRA_PASS_BEFORE):
+            in_bin = task.in_bin(model, data).mean()
+            short = in_bin < SCOOP_MARGIN * task.success_fraction and self.steps < self.EXTRA_PASS_BEFORE
+            if not short and in_bin < task.success_fraction and self.steps < self.LAST_PASS_BEFORE:
+                self._scoop_pass(self._extra_lane())
+                return True
+            if not short:
                 self._walk_scoop(task.rest_pose(model, data) + UP * 0.06, 0.0, self.HANDLE_REACH)
                 self._phase = "lower"
                 return True
