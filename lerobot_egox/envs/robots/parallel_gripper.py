@@ -62,11 +62,12 @@ def gripper_xml(prefix: str = "", size: GripperSize = GripperSize(), rgba: str =
     )
 
 
-def actuator_xml(prefix: str = "", size: GripperSize = GripperSize()) -> str:
-    """A force-limited position servo on the opening joint: a closed set-point on an object squeezes it."""
+def actuator_xml(prefix: str = "", size: GripperSize = GripperSize(), kp: float = 800.0) -> str:
+    """A force-limited position servo on the opening joint: a closed set-point on an object squeezes it (with
+    ``kp`` times the remaining opening, up to the force limit)."""
     lead, _ = joint_names(prefix)
     return (
-        f'<position name="{lead}" joint="{lead}" kp="800" dampratio="1" ctrlrange="0 {size.max_opening}" '
+        f'<position name="{lead}" joint="{lead}" kp="{kp}" dampratio="1" ctrlrange="0 {size.max_opening}" '
         f'forcerange="{-size.force} {size.force}"/>'
     )
 
