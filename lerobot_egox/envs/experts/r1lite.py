@@ -1,0 +1,95 @@
+"""R1 Lite experts: the mobile base drives up to the table and shifts toward each piece of work (body-pose
+action); the arms do the rest with top-down gripper grasps (Sort) and a grasp of the scoop's handle (Scoop).
+
+While the body moves, the arms that are not moving keep their targets fixed relative to the body (they ride
+along), so that a resting arm stays in its ready posture wherever the base goes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lerobot_egox import geometry
+from lerobot_egox.envs.egox_env import EgoXEnv
+from lerobot_egox.envs.experts.base import BODY, Expert
+from lerobot_egox.envs.experts.scoop import ScoopExpert
+from lerobot_egox.envs.experts.sort import SortExpert
+from lerobot_egox.envs.robots.r1lite import START
+
+STANCE_X = -0.18  # world x of the base at the table: its front stays behind the table's near edge
+BODY_SPEED = 0.15  # m/s of the base
+
+
+class BodyRidingExpert(Expert):
+    """An expert whose resting arms (and their home poses) move with the body during body moves."""
+
+    def _body_key(self, x: float, y: float, yaw: float) -> None:
+        """Queue a body key pose that puts the base at world (x, y) turned ``yaw``."""
+        fu0 = self._home[BODY]
+        offset = fu0[0] - np.array([*START, 0.0])  # F_u's position relative to the base, at yaw 0
+        pos = np.array([x, y, 0.0]) + geometry.rot_z(yaw) @ offset
+        self.move_body(pos, yaw, speed=BODY_SPEED)
+
+    def act(self) -> np.ndarray:
+        before = self._current[BODY]
+        action = super().act()
+        after = self._current[BODY]
+        if after is not before:
+            delta = geometry.se3(after[1], after[0]) @ geometry.se3_inverse(geometry.se3(before[1], before[0]))
+            for ee in self.env.robot.end_effectors:
+                pos, rot, grip = self._current[ee.side]
+                self._current[ee.side] = (delta[:3, :3] @ pos + delta[:3, 3], delta[:3, :3] @ rot, grip)
+                home_pos, home_rot = self._home[ee.side]
+                self._home[ee.side] = (delta[:3, :3] @ home_pos + delta[:3, 3], delta[:3, :3] @ home_rot)
+            action = self.action()
+        return action
+
+
+class R1LiteSortExpert(BodyRidingExpert, SortExpert):
+    """Sort: drive up to the table, then per block shift the base toward the block's way and move the block with
+    the arm on that side."""
+
+    SHIFT = 0.3  # fraction of the way's lateral position that the base shifts toward
+    MAX_SHIFT = 0.1
+
+    def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
+        super().__init__(env, rng, side)
+        self._body_y = START[1]
+
+    def side_for(self, block_xy: np.ndarray, container_xy: np.ndarray) -> str:
+        """The arm on the side of the block's way, seen from where the base stands for it."""
+        return "left" if (block_xy[1] + container_xy[1]) / 2 > self._body_y else "right"
+
+    def plan(self) -> bool:
+        if self._holding is None and self._todo:
+            task, data, model = self.env.task_obj, self.env.data, self.env.model
+            block = task.blocks[self._todo[0]]
+            container = data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]][:2]
+            middle = (data.body(block.body).xpos[1] + container[1]) / 2
+            self._body_y = float(np.clip(self.SHIFT * middle, -self.MAX_SHIFT, self.MAX_SHIFT))
+            self._body_y += self.rng.uniform(-0.02, 0.02)
+            self._body_key(STANCE_X + self.rng.uniform(-0.02, 0.0), self._body_y, self.rng.uniform(-0.05, 0.05))
+        return super().plan()
+
+
+class R1LiteScoopExpert(BodyRidingExpert, ScoopExpert):
+    """Scoop: drive up to the table, shifted a little toward the ledge, then scoop with the right arm."""
+
+    def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
+        super().__init__(env, rng, side)
+        self._arrived = False
+
+    def plan(self) -> bool:
+        if not self._arrived:
+            self._arrived = True
+            y = -0.05 + self.rng.uniform(-0.02, 0.02)
+            self._body_key(STANCE_X + self.rng.uniform(-0.02, 0.0), y, self.rng.uniform(-0.04, 0.04))
+            return True
+        return super().plan()
+
+
+def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
+    """The R1 Lite expert of an env's task."""
+    if env.task == "scoop":
+        return R1LiteScoopExpert(env, rng, side="right")
+    return R1LiteSortExpert(env, rng)
