@@ -38,7 +38,8 @@ HEAD_PITCH_XYAXES = "0.75 0 0.66"  # camera y axis up and forward: the camera lo
 START = (-0.42, 0.0)  # world (x, y) of the base at reset: set back from the table, which it then drives up to
 TABLE_NEAR_EDGE = 0.18
 SIDES = {"left": 1.0, "right": -1.0}
-GRIPPER = pg.GripperSize(max_opening=0.05)
+GRIPPER = pg.GripperSize(max_opening=0.05, force=60.0)
+GRIPPER_KP = 4000
 LINK = 'rgba="0.85 0.85 0.88 1"'
 DARK = 'rgba="0.2 0.2 0.22 1"'
 NO_COLLISION = 'contype="2" conaffinity="2"'  # base and torso geoms: no contact with the floor, table or objects
@@ -124,7 +125,7 @@ def build() -> RobotModel:
     for side, s in SIDES.items():
         names = arm_joints(side)
         actuators += [_servo(j, 3000, lo, hi) for j, (lo, hi) in zip(names, ARM_RANGES, strict=True)]
-        actuators.append(pg.actuator_xml(f"{side}_", GRIPPER))
+        actuators.append(pg.actuator_xml(f"{side}_", GRIPPER).replace('kp="800"', f'kp="{GRIPPER_KP}"'))
         mirror = (s, 1, 1, 1, s, s)
         home |= {j: q * m for j, q, m in zip(names, ARM_HOME, mirror, strict=True)}
         home[pg.joint_names(f"{side}_")[0]] = GRIPPER.max_opening
