@@ -12,13 +12,13 @@ import numpy as np
 from lerobot_egox import geometry
 from lerobot_egox.envs import scoop
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import BODY, Expert
+from lerobot_egox.envs.experts.base import BODY, SPEED, Expert
 from lerobot_egox.envs.experts.scoop import ScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robots.r1lite import START
 
 STANCE_X = -0.18  # world x of the base at the table: its front stays behind the table's near edge
-BODY_SPEED = 0.15  # m/s of the base
+BODY_SPEED = 0.2  # m/s of the base
 
 
 class BodyRidingExpert(Expert):
@@ -47,29 +47,60 @@ class BodyRidingExpert(Expert):
 
 
 class R1LiteSortExpert(BodyRidingExpert, SortExpert):
-    """Sort: drive up to the table, then per block shift the base toward the block's way and move the block with
-    the arm on that side."""
+    """Sort: drive up to the table; per block, shift the base sideways so that the block and its container both
+    lie in the comfortable lateral band of the arm that moves it (inward of its shoulder); where no base position
+    serves both, shift for the grasp and again, carrying the block, for the place."""
 
-    SHIFT = 0.3  # fraction of the way's lateral position that the base shifts toward
-    MAX_SHIFT = 0.1
+    PACE = 1.3  # the arm moves this much faster than the default expert pace: four blocks fit the episode
+    SHOULDER_Y = 0.366  # lateral offset of each shoulder from the base's centre line
+    GRASP_BAND = (0.12, 0.36)  # comfortable inward offsets of a block from the shoulder, metres
+    PLACE_BAND = (0.12, 0.30)  # ... and of a container (farther away, so a narrower band)
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
         super().__init__(env, rng, side)
-        self._body_y = START[1]
+        self._stance_x = STANCE_X + rng.uniform(-0.02, 0.0)
+        self._next_side = self.side
+        self._place_y: float | None = None
+
+    def move(self, pos, rot: np.ndarray | None = None, grip: float | None = None, speed: float = SPEED) -> None:
+        super().move(pos, rot, grip, speed * self.PACE)
 
     def side_for(self, block_xy: np.ndarray, container_xy: np.ndarray) -> str:
-        """The arm on the side of the block's way, seen from where the base stands for it."""
-        return "left" if (block_xy[1] + container_xy[1]) / 2 > self._body_y else "right"
+        """The arm chosen with the base position for this block (:meth:`_stances`)."""
+        return self._next_side
+
+    def _band(self, side: str, y: float, band: tuple[float, float]) -> tuple[float, float]:
+        """The base y interval that puts world ``y`` in ``band`` inward of ``side``'s shoulder."""
+        s = 1.0 if side == "left" else -1.0
+        ends = (y + s * (band[0] - self.SHOULDER_Y), y + s * (band[1] - self.SHOULDER_Y))
+        return min(ends), max(ends)
+
+    def _stances(self, block_y: float, container_y: float) -> tuple[str, float, float | None]:
+        """(side, base y for the grasp, base y for the place or None if the grasp stance serves)."""
+        options = []
+        for side in ("left", "right"):
+            lo_g, hi_g = self._band(side, block_y, self.GRASP_BAND)
+            lo_p, hi_p = self._band(side, container_y, self.PLACE_BAND)
+            lo, hi = max(lo_g, lo_p), min(hi_g, hi_p)
+            if lo <= hi:
+                options.append((lo - hi, side, lo + (hi - lo) * self.rng.uniform(0.3, 0.7), None))
+            else:  # the grasp stance nearest the place band, then the place stance nearest the grasp one
+                grasp_y = float(np.clip((lo_p + hi_p) / 2, lo_g, hi_g))
+                options.append((lo - hi, side, grasp_y, float(np.clip(grasp_y, lo_p, hi_p))))
+        _, side, grasp_y, place_y = min(options, key=lambda o: o[0])
+        return side, grasp_y, place_y
 
     def plan(self) -> bool:
+        task, data, model = self.env.task_obj, self.env.data, self.env.model
+        yaw = self.rng.uniform(-0.05, 0.05)
         if self._holding is None and self._todo:
-            task, data, model = self.env.task_obj, self.env.data, self.env.model
             block = task.blocks[self._todo[0]]
             container = data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]][:2]
-            middle = (data.body(block.body).xpos[1] + container[1]) / 2
-            self._body_y = float(np.clip(self.SHIFT * middle, -self.MAX_SHIFT, self.MAX_SHIFT))
-            self._body_y += self.rng.uniform(-0.02, 0.02)
-            self._body_key(STANCE_X + self.rng.uniform(-0.02, 0.0), self._body_y, self.rng.uniform(-0.05, 0.05))
+            self._next_side, grasp_y, self._place_y = self._stances(data.body(block.body).xpos[1], container[1])
+            self._body_key(self._stance_x, grasp_y, yaw)
+        elif self._holding is not None and self._place_y is not None:
+            self._body_key(self._stance_x, self._place_y, yaw)
+            self._place_y = None
         return super().plan()
 
 
