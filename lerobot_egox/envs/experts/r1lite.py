@@ -18,7 +18,7 @@ from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robots.r1lite import START
 
 STANCE_X = -0.18  # world x of the base at the table: its front stays behind the table's near edge
-BODY_SPEED = 0.2  # m/s of the base
+BODY_SPEED = 0.3  # m/s of the base
 
 
 class BodyRidingExpert(Expert):
@@ -51,19 +51,25 @@ class R1LiteSortExpert(BodyRidingExpert, SortExpert):
     lie in the comfortable lateral band of the arm that moves it (inward of its shoulder); where no base position
     serves both, shift for the grasp and again, carrying the block, for the place."""
 
-    PACE = 1.3  # the arm moves this much faster than the default expert pace: four blocks fit the episode
-    SHOULDER_Y = 0.366  # lateral offset of each shoulder from the base's centre line
-    GRASP_BAND = (0.12, 0.36)  # comfortable inward offsets of a block from the shoulder, metres
-    PLACE_BAND = (0.12, 0.30)  # ... and of a container (farther away, so a narrower band)
+    PACE = 1.3  # the arm moves this much faster than the default expert pace, ...
+    GRIP_PACE = 0.6  # ... and the stiff gripper closes and opens in this fraction of the default time
+    GRASP_BAND = (0.15, 0.33)  # comfortable inward offsets of a block from the shoulder, metres
+    PLACE_BAND = (0.12, 0.28)  # ... and of a container (farther away, so a narrower band)
+    NEAR = 0.12  # a block is grasped at least this far ahead of the shoulder: the base backs off for near ones
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
         super().__init__(env, rng, side)
         self._stance_x = STANCE_X + rng.uniform(-0.02, 0.0)
+        shoulder = env.data.body(f"{env.robot.end_effectors[0].side}_arm_link2").xpos - env.data.body("base").xpos
+        self._shoulder = np.abs(shoulder[:2])  # (ahead of, beside) the base origin
         self._next_side = self.side
-        self._place_y: float | None = None
+        self._place: tuple[float, float] | None = None
 
     def move(self, pos, rot: np.ndarray | None = None, grip: float | None = None, speed: float = SPEED) -> None:
         super().move(pos, rot, grip, speed * self.PACE)
+
+    def grip(self, value: float, steps: int = 8) -> None:
+        super().grip(value, steps=round(steps * self.GRIP_PACE))
 
     def side_for(self, block_xy: np.ndarray, container_xy: np.ndarray) -> str:
         """The arm chosen with the base position for this block (:meth:`_stances`)."""
@@ -72,11 +78,11 @@ class R1LiteSortExpert(BodyRidingExpert, SortExpert):
     def _band(self, side: str, y: float, band: tuple[float, float]) -> tuple[float, float]:
         """The base y interval that puts world ``y`` in ``band`` inward of ``side``'s shoulder."""
         s = 1.0 if side == "left" else -1.0
-        ends = (y + s * (band[0] - self.SHOULDER_Y), y + s * (band[1] - self.SHOULDER_Y))
+        ends = (y + s * (band[0] - self._shoulder[1]), y + s * (band[1] - self._shoulder[1]))
         return min(ends), max(ends)
 
     def _stances(self, block_y: float, container_y: float) -> tuple[str, float, float | None]:
-        """(side, base y for the grasp, base y for the place or None if the grasp stance serves)."""
+        """(side, base y for the grasp, base y for the place or None if the grasp stance serves it)."""
         options = []
         for side in ("left", "right"):
             lo_g, hi_g = self._band(side, block_y, self.GRASP_BAND)
@@ -94,13 +100,16 @@ class R1LiteSortExpert(BodyRidingExpert, SortExpert):
         task, data, model = self.env.task_obj, self.env.data, self.env.model
         yaw = self.rng.uniform(-0.05, 0.05)
         if self._holding is None and self._todo:
-            block = task.blocks[self._todo[0]]
-            container = data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]][:2]
-            self._next_side, grasp_y, self._place_y = self._stances(data.body(block.body).xpos[1], container[1])
-            self._body_key(self._stance_x, grasp_y, yaw)
-        elif self._holding is not None and self._place_y is not None:
-            self._body_key(self._stance_x, self._place_y, yaw)
-            self._place_y = None
+            block = data.body(task.blocks[self._todo[0]].body).xpos
+            container = data.mocap_pos[model.body(task.containers[task.blocks[self._todo[0]].color]).mocapid[0]]
+            self._next_side, grasp_y, place_y = self._stances(block[1], container[1])
+            grasp_x = min(self._stance_x, block[0] - self.NEAR - self._shoulder[0])
+            self._body_key(grasp_x, grasp_y, yaw)
+            far = grasp_x < self._stance_x - 0.01
+            self._place = (self._stance_x, grasp_y if place_y is None else place_y) if far or place_y else None
+        elif self._holding is not None and self._place is not None:
+            self._body_key(*self._place, yaw)
+            self._place = None
         return super().plan()
 
 
