@@ -15,6 +15,7 @@ from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.experts.base import BODY, SPEED, Expert
 from lerobot_egox.envs.experts.scoop import ScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
+from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.robots.r1lite import START
 
 STANCE_X = -0.18  # world x of the base at the table: its front stays behind the table's near edge
@@ -81,36 +82,61 @@ class R1LiteSortExpert(BodyRidingExpert, SortExpert):
         ends = (y + s * (band[0] - self._shoulder[1]), y + s * (band[1] - self._shoulder[1]))
         return min(ends), max(ends)
 
-    def _stances(self, block_y: float, container_y: float) -> tuple[str, float, float | None]:
-        """(side, base y for the grasp, base y for the place or None if the grasp stance serves it)."""
+    def _best_side(self, block_y: float, container_y: float) -> tuple[float, str, tuple, tuple]:
+        """(gap, side, grasp interval, place interval) of the arm whose base y intervals for the grasp and for the
+        place overlap most (gap < 0) or miss each other least."""
         options = []
         for side in ("left", "right"):
-            lo_g, hi_g = self._band(side, block_y, self.GRASP_BAND)
-            lo_p, hi_p = self._band(side, container_y, self.PLACE_BAND)
+            grasp = self._band(side, block_y, self.GRASP_BAND)
+            place = self._band(side, container_y, self.PLACE_BAND)
+            options.append((max(grasp[0], place[0]) - min(grasp[1], place[1]), side, grasp, place))
+        return min(options)
+
+    def _stances(self, block_y: float, container_y: float) -> tuple[str, float, float | None]:
+        """(side, base y for the grasp, base y for the place or None if the grasp stance serves it)."""
+        gap, side, (lo_g, hi_g), (lo_p, hi_p) = self._best_side(block_y, container_y)
+        if gap <= 0:
             lo, hi = max(lo_g, lo_p), min(hi_g, hi_p)
-            if lo <= hi:
-                options.append((lo - hi, side, lo + (hi - lo) * self.rng.uniform(0.3, 0.7), None))
-            else:  # the grasp stance nearest the place band, then the place stance nearest the grasp one
-                grasp_y = float(np.clip((lo_p + hi_p) / 2, lo_g, hi_g))
-                options.append((lo - hi, side, grasp_y, float(np.clip(grasp_y, lo_p, hi_p))))
-        _, side, grasp_y, place_y = min(options, key=lambda o: o[0])
-        return side, grasp_y, place_y
+            return side, lo + (hi - lo) * self.rng.uniform(0.3, 0.7), None
+        grasp_y = float(np.clip((lo_p + hi_p) / 2, lo_g, hi_g))  # the grasp stance nearest the place interval
+        return side, grasp_y, float(np.clip(grasp_y, lo_p, hi_p))
+
+    def _way(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """World positions of block ``index`` and of its container."""
+        task, data, model = self.env.task_obj, self.env.data, self.env.model
+        block = task.blocks[index]
+        return data.body(block.body).xpos.copy(), data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]]
 
     def plan(self) -> bool:
-        task, data, model = self.env.task_obj, self.env.data, self.env.model
         yaw = self.rng.uniform(-0.05, 0.05)
-        if self._holding is None and self._todo:
-            block = data.body(task.blocks[self._todo[0]].body).xpos
-            container = data.mocap_pos[model.body(task.containers[task.blocks[self._todo[0]].color]).mocapid[0]]
-            self._next_side, grasp_y, place_y = self._stances(block[1], container[1])
-            grasp_x = min(self._stance_x, block[0] - self.NEAR - self._shoulder[0])
-            self._body_key(grasp_x, grasp_y, yaw)
-            far = grasp_x < self._stance_x - 0.01
-            self._place = (self._stance_x, grasp_y if place_y is None else place_y) if far or place_y else None
-        elif self._holding is not None and self._place is not None:
+        if self._holding is None:
+            if self._todo:
+                block, container = self._way(self._todo[0])
+                self._next_side, grasp_y, place_y = self._stances(block[1], container[1])
+                grasp_x = min(self._stance_x, block[0] - self.NEAR - self._shoulder[0])
+                self._body_key(grasp_x, grasp_y, yaw)
+                far = grasp_x < self._stance_x - 0.01
+                self._place = (self._stance_x, grasp_y if place_y is None else place_y) if far or place_y else None
+            return super().plan()
+        # Place (as SortExpert), with the base shifting first where planned; the arm goes home only to clear the
+        # way for the other arm.
+        if self._place is not None:
             self._body_key(*self._place, yaw)
             self._place = None
-        return super().plan()
+        block, self._holding = self._holding, None
+        data = self.env.data
+        offset = data.body(block.body).xpos[:2] - data.site(self.ee.ee_site).xpos[:2]
+        target = self._way(self.env.task_obj.blocks.index(block))[1][:2] - offset
+        carry_z = TABLE_HEIGHT + self.ee.grasp_depth + 0.13
+        self.move(np.array([*target, carry_z]) + self.jitter())
+        self.move([*target, carry_z - 0.05], speed=0.15)
+        self.grip(0.0, steps=8)
+        self.move([*target, carry_z], speed=0.2)
+        if self._todo:  # (after the last block, the expert sends the arm home anyway)
+            block_pos, container = self._way(self._todo[0])
+            if self._best_side(block_pos[1], container[1])[1] != self.side:
+                self.move(*self._home[self.side])
+        return True
 
 
 class R1LiteScoopExpert(BodyRidingExpert, ScoopExpert):
