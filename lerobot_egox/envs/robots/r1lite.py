@@ -34,7 +34,7 @@ TORSO_HOME = {"torso_1": 0.25, "torso_2": 0.45, "torso_3": -0.70}
 # Ready posture of each arm: gripper pointing down in front of the shoulder, above the table (left side; the right
 # arm mirrors joints 1, 5 and 6).
 ARM_HOME = (-0.58, 2.34, -0.37, -0.4, 0.0, -0.58)
-HEAD_PITCH_XYAXES = "0.75 0 0.66"  # camera y axis up and forward: the camera looks about 49 deg down
+HEAD_PITCH_XYAXES = "0.866 0 0.5"  # camera y axis up and forward: the camera looks 60 deg down
 START = (-0.42, 0.0)  # world (x, y) of the base at reset: set back from the table, which it then drives up to
 TABLE_NEAR_EDGE = 0.18
 SIDES = {"left": 1.0, "right": -1.0}
@@ -102,7 +102,7 @@ def worldbody_xml() -> str:
         f'<body name="torso_link1" pos="0.092 0 0.331" gravcomp="1">{_torso_joint("torso_1")}<geom {torso}/>'
         f'<body name="torso_link2" pos="0 0 0.35" gravcomp="1">{_torso_joint("torso_2")}<geom {torso}/>'
         f'<body name="torso_link3" pos="0 0 0.35" gravcomp="1">{_torso_joint("torso_3")}'
-        f'<geom type="box" size="0.07 0.3 0.05" pos="0 0 0.1" {LINK} {NO_COLLISION} mass="3"/>'
+        f'<geom type="box" size="0.045 0.3 0.05" pos="-0.02 0 0.1" {LINK} {NO_COLLISION} mass="3"/>'
         f'<geom type="capsule" fromto="0 0 0.15 0 0 0.58" size="0.03" {DARK} {NO_COLLISION} mass="0.5"/>'
         f'<geom type="box" size="0.04 0.08 0.04" pos="0.02 0 0.632" {DARK} {NO_COLLISION} mass="0.3"/>'
         f'<camera name="main" pos="0.055 0 0.632" xyaxes="0 -1 0 {HEAD_PITCH_XYAXES}" fovy="75"/>'
