@@ -145,6 +145,7 @@ class R1LiteScoopExpert(BodyRidingExpert, ScoopExpert):
 
     WORK_Y = -0.05  # world y of the base while grasping, scooping and returning the scoop
     POUR_Y = -0.06  # y of the base relative to the bin's while pouring
+    TIP_BACK = (-0.6, 0.1)  # the handle turns a little in the gripper under the load: aim further back
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
         super().__init__(env, rng, side)

@@ -4,12 +4,16 @@ Kinematics of the public R1 Lite model: torso pitch joints ``torso_1`` at (0.092
 (0.182 above the floor), ``torso_2`` and ``torso_3`` each 0.35 above the previous one; arms based on the top torso
 link at (0, +-0.335, 0.123) with axes z, y, y, y, z, x, offsets (0, 0.031, 0.049), (-0.30, 0, 0), (0.175, 0, 0.075),
 (0.08, -0.031, 0.04), (0.022, 0, -0.04) (y mirrored on the right) and the gripper 0.082 ahead of the last joint;
-the head camera on the top torso link at (0.055, 0, 0.632).
+the head camera on the top torso link at (0.055, 0, 0.632). The arm bases are mounted upright (joint 1 axis up, as
+the shared notes give no mount rotation), so the elbows work above the shoulders. The gripper
+(:mod:`~lerobot_egox.envs.robots.parallel_gripper`, 0.05 per finger) points along the last link's x and closes
+along its z, and its servo is stiffer than the module's default (kp 4000, 60 N): a kp of 800 squeezes a 2.6 cm
+scoop handle with only about 10 N, and the scoop then pivots in the grasp.
 
 Simplifications: the swerve base is a kinematic planar base (slide x, slide y, hinge yaw from the world, position
-servos; its geoms do not collide, the wheels do not touch the floor); the torso joints are held at a
-forward-leaning work posture (the IK keeps them there), so that the top torso link, which carries the camera,
-moves only with the base: it is the body frame the body-pose action drives.
+servos; its geoms and the torso's do not collide with anything, the wheels do not touch the floor); the torso
+joints are held at a forward-leaning work posture (the IK keeps them there), so that the top torso link, which
+carries the camera, moves only with the base: it is the body frame the body-pose action drives.
 """
 
 from __future__ import annotations
