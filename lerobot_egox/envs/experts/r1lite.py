@@ -72,6 +72,13 @@ class R1LiteSortExpert(BodyRidingExpert, SortExpert):
     def grip(self, value: float, steps: int = 8) -> None:
         super().grip(value, steps=round(steps * self.GRIP_PACE))
 
+    def grasp_yaw(self, xy: np.ndarray, yaw: float, others: list[np.ndarray]) -> float:
+        """:meth:`SortExpert.grasp_yaw` with the containers as obstacles too: the open fingers of a gripper reach
+        farther out than a hand's, and would catch a container wall next to a block near the row."""
+        model, data = self.env.model, self.env.data
+        containers = [data.mocap_pos[model.body(c).mocapid[0]][:2] for c in self.env.task_obj.containers.values()]
+        return SortExpert.grasp_yaw(xy, yaw, [*others, *containers])
+
     def side_for(self, block_xy: np.ndarray, container_xy: np.ndarray) -> str:
         """The arm chosen with the base position for this block (:meth:`_stances`)."""
         return self._next_side
