@@ -33,6 +33,7 @@ class BodyRidingExpert(Expert):
         self.move_body(pos, yaw, speed=BODY_SPEED)
 
     def act(self) -> np.ndarray:
+        """The next EgoX action; a body step carries the arms' targets and home poses along with the body."""
         before = self._current[BODY]
         action = super().act()
         after = self._current[BODY]
