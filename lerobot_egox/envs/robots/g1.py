@@ -87,7 +87,8 @@ def _joint(name: str, axis: str, limits: tuple[float, float]) -> str:
 
 
 def _capsule(name: str, fromto: tuple[float, ...], radius: float, mass: float, rgba: str = WHITE) -> str:
-    return f'<geom name="{name}" type="capsule" fromto="{" ".join(f"{v:g}" for v in fromto)}" size="{radius}" {rgba} mass="{mass}"/>'
+    ends = " ".join(f"{v:g}" for v in fromto)
+    return f'<geom name="{name}" type="capsule" fromto="{ends}" size="{radius}" {rgba} mass="{mass}"/>'
 
 
 def arm_xml(side: str) -> str:

@@ -17,12 +17,13 @@ FINGERS = ("index", "middle", "ring", "pinky")
 FINGER_Y = {"index": 0.0285, "middle": 0.0095, "ring": -0.0095, "pinky": -0.0285}  # on the index side of +y
 PROXIMAL = 0.038  # finger proximal link length (the real hand's 0.032, scaled 1.2x to pinch 3.6-5 cm cubes)
 TIP = {"index": 0.054, "middle": 0.058, "ring": 0.054, "pinky": 0.044}  # intermediate link to the tip (1.2x)
-THUMB = (0.032, 0.026, 0.024)  # thumb proximal, intermediate, distal link lengths
+THUMB = (0.025, 0.02, 0.02)  # thumb proximal, intermediate, distal link lengths
 RADIUS = 0.008
 PALM_HALF = (0.035, 0.038, 0.012)
 FINGER_RANGE = (0.0, 1.47)
 THUMB_YAW_RANGE = (0.0, 1.308)
 THUMB_PITCH_RANGE = (0.0, 0.6)
+THUMB_BASE_FLEX = 1.0  # the thumb's proximal link leaves the palm already bent this far toward the palm normal
 THUMB_YAW_FACING = 0.654  # thumb yaw at which the thumb points straight back, facing the fingers across the palm
 # Mimic couplings of the Inspire hand: (follower suffix, leader suffix, ratio, offset).
 FINGER_COUPLING = (1.064, -0.045)
@@ -95,7 +96,7 @@ def hand_xml(side: str) -> str:
         f"{_joint(f'{side}_thumb_yaw', f'0 0 {-mirror}', THUMB_YAW_RANGE)}"
         f'<geom name="{side}_thumb_base" type="sphere" size="{RADIUS + 0.002}" rgba="0.75 0.75 0.78 1" mass="0.015" '
         f"{CONTACT}/>"
-        f'<body name="{side}_thumb_proximal" gravcomp="1">'
+        f'<body name="{side}_thumb_proximal" axisangle="{flex} {THUMB_BASE_FLEX}" gravcomp="1">'
         f"{_joint(f'{side}_thumb_pitch', flex, THUMB_PITCH_RANGE)}"
         f'<geom name="{side}_thumb_proximal" fromto="0 0 0 {l1} 0 0" {CAPSULE}/>'
         f'<body name="{side}_{mid}" pos="{l1} 0 0" gravcomp="1">'
@@ -122,7 +123,7 @@ def home(side: str) -> dict[str, float]:
     return values | {follower: 0.0 for follower, *_ in coupling(side)}
 
 
-def actuators_xml(side: str, kp: float = 8.0, force: float = 5.0) -> str:
+def actuators_xml(side: str, kp: float = 20.0, force: float = 10.0) -> str:
     """Force-limited position servos for the 6 actuated joints: a closed set-point on an object squeezes it."""
     return "".join(
         f'<position name="{j}" joint="{j}" kp="{kp}" dampratio="1" forcerange="{-force} {force}" ctrlrange="-0.1 1.6"/>'

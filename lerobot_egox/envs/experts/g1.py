@@ -1,0 +1,107 @@
+"""G1 expert tuning: each arm works the blocks and containers it reaches best, grasp yaws the wrist can turn to,
+and the Scoop handle grasped with the right hand closer to the palm."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lerobot_egox.envs import scoop
+from lerobot_egox.envs.egox_env import EgoXEnv
+from lerobot_egox.envs.experts.base import SWEEP, UP, Expert, yaw_of
+from lerobot_egox.envs.experts.scoop import ScoopExpert
+from lerobot_egox.envs.experts.sort import SortExpert
+
+
+class G1SortExpert(SortExpert):
+    """Sort with two short arms: a block goes with the arm whose shoulder is nearest the farther of the block and
+    its container, grasped at the face-aligned yaw nearest the direction from that shoulder to the block (the hand
+    pinches along its x, so a yaw and its opposite are the same grasp: the one the wrist turns to is chosen)."""
+
+    def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
+        super().__init__(env, rng, side)
+        self._shoulder = {
+            ee.side: env.data.body(f"{ee.side}_shoulder_pitch_link").xpos[:2].copy() for ee in env.robot.end_effectors
+        }
+
+    def side_for(self, block_xy: np.ndarray, container_xy: np.ndarray) -> str:
+        def reach(side: str) -> float:
+            shoulder = self._shoulder[side]
+            return max(np.linalg.norm(block_xy - shoulder), np.linalg.norm(container_xy - shoulder))
+
+        return min(self._shoulder, key=reach)
+
+    def grasp_yaw(self, xy: np.ndarray, yaw: float, others: list[np.ndarray]) -> float:
+        """Of the face-aligned yaws within a quarter turn of the shoulder-to-block direction, the nearest to it whose
+        closing sweep misses the other blocks."""
+        natural = float(np.arctan2(*(xy - self._shoulder[self.side])[::-1]))
+        nearest = natural + (yaw - natural + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        candidates = (nearest, nearest - np.pi / 2 if nearest > natural else nearest + np.pi / 2)
+        for candidate in candidates:
+            axis = np.array([np.cos(candidate), np.sin(candidate)])
+            clear = all(abs((o - xy) @ axis) > SWEEP[0] or abs(np.cross(axis, o - xy)) > SWEEP[1] for o in others)
+            if clear:
+                return float(candidate)
+        return float(candidates[0])
+
+
+class G1ScoopExpert(ScoopExpert):
+    """Scoop with the right hand (the ledge is on its side); the handle is grasped with the palm closer to it than a
+    cube, so that the curled fingers and the thumb meet around its sides."""
+
+    HANDLE_DEPTH = 0.02  # palm face above the handle's centre line
+    DRAG_CLEARANCE = -0.006  # the handle gives in the pinch: the lip is planned into the floor to stay on it
+    TIP_BACK = (-0.45, 0.08)
+    TIP_LIFT = 0.005  # the lip rises this much while the dish tips back about it
+    LANES = (-0.032, 0.012)  # the curled fingers reach past the dish on +y: the lanes keep them off the +y wall
+    START_GAP = 0.03  # the drag starts this far from the near wall: the hand behind the dish stays off the wall
+    LIP_PITCH = 0.45  # rad, front-down while dragging (the default expert's 0.12)
+
+    def plan(self) -> bool:
+        if self._phase != "grasp":
+            return super().plan()
+        scoop_pose = self._scoop()
+        grip = scoop_pose[:3, :3] @ np.array([scoop.GRIP_X, 0.0, scoop.GRIP_Z]) + scoop_pose[:3, 3]
+        rot = self.palm_down(yaw_of(scoop_pose[:3, :3]) + np.pi / 2)  # fingers across the handle
+        self.move(grip + UP * (self.HANDLE_DEPTH + 0.08) + self.jitter(), rot, 0.0)
+        self.move(grip + UP * self.HANDLE_DEPTH + self.jitter(0.002), speed=0.2)
+        self.grip(1.0, steps=10)
+        self.move(grip + UP * (self.HANDLE_DEPTH + 0.07), speed=0.15)
+        self._phase = "grasped"
+        return True
+
+    def _extra_lane(self) -> float:
+        return float(self.rng.uniform(self.LANES[0], self.LANES[1]))
+
+    def _scoop_pass(self, lane: float) -> None:
+        """:meth:`ScoopExpert._scoop_pass` with the dish pitched :attr:`LIP_PITCH` front-down while dragging: the
+        pinched handle lets the dish tip back when it lands on litter, and a steeper lip still gets under it."""
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        box = task.box_pos(model, data)
+        floor = box[2] + scoop.BOX_WALL
+        dx = scoop.DISH[0]
+        lip_pitch = self.LIP_PITCH + self.rng.uniform(-0.03, 0.03)
+        start_x = box[0] - scoop.BOX_INNER[0] + dx + self.START_GAP
+        end_x = box[0] + scoop.BOX_INNER[0] - dx - 0.012
+        y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
+        low = floor + dx * np.sin(lip_pitch) + self.DRAG_CLEARANCE
+        top = box[2] + scoop.BOX_HEIGHT
+        self._move_scoop([start_x, y, top + 0.05], lip_pitch, speed=0.25)
+        self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
+        self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
+        tip_pitch, tip_speed = self.TIP_BACK
+        # Tip back about the lip, which stays on the floor: the handle end (and the curled fingers) drop less.
+        lip = np.array([end_x + dx * np.cos(lip_pitch), y, low - dx * np.sin(lip_pitch) + self.TIP_LIFT])
+        self._move_scoop(lip - dx * np.array([np.cos(tip_pitch), 0.0, -np.sin(tip_pitch)]), tip_pitch, tip_speed)
+        self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
+        bin_pos = task.bin_pos(model, data)
+        over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
+        self._move_scoop(over, -0.4, speed=0.25)
+        self._move_scoop(over, 0.9 + self.rng.uniform(-0.1, 0.1), speed=0.2)
+        self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2)
+
+
+def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
+    """The G1 expert of an env's task."""
+    if env.task == "scoop":
+        return G1ScoopExpert(env, rng, side="right")
+    return G1SortExpert(env, rng)
