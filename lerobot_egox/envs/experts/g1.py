@@ -7,9 +7,13 @@ import numpy as np
 
 from lerobot_egox.envs import scoop
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import SWEEP, UP, Expert, yaw_of
+from lerobot_egox.envs.experts.base import SPEED, SWEEP, UP, Expert, yaw_of
 from lerobot_egox.envs.experts.scoop import ScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
+from lerobot_egox.envs.robot import TABLE_HEIGHT
+
+SORT_SPEEDUP = 1.35
+RELEASE_CLEARANCE = 0.02  # the block's bottom above the table when the hand opens in a container (floor + 1.4 cm)
 
 
 class G1SortExpert(SortExpert):
@@ -23,6 +27,46 @@ class G1SortExpert(SortExpert):
             ee.side: env.data.body(f"{ee.side}_shoulder_pitch_link").xpos[:2].copy() for ee in env.robot.end_effectors
         }
 
+    def move(self, pos, rot: np.ndarray | None = None, grip: float | None = None, speed: float = SPEED) -> None:
+        """:meth:`Expert.move` at :data:`SORT_SPEEDUP` times the speed: four blocks, each on a longer way (a hand
+        goes home after its last block), fit the episode."""
+        super().move(pos, rot, grip, speed * SORT_SPEEDUP)
+
+    def plan(self) -> bool:
+        if self._holding is None:
+            return super().plan()
+        # Place: the block itself over the container centre, the hand turned on the way to point from its shoulder
+        # to the container (the short arm reaches the far containers only that way), lowered into the container
+        # before the hand opens (the thumb pushes the block toward the fingers as they open: released high, the
+        # block would be flung over a wall).
+        task, data, model = self.env.task_obj, self.env.data, self.env.model
+        block, self._holding = self._holding, None
+        carry_z = TABLE_HEIGHT + self.ee.grasp_depth + 0.13
+        site = self.env.world_from_site(self.ee.ee_site)
+        local = site[:3, :3].T @ (data.body(block.body).xpos - site[:3, 3])  # the block in the hand frame
+        container = data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]][:2]
+        rot = self.palm_down(self._natural_yaw(container))
+        offset = rot @ local
+        target = container - offset[:2]
+        release_z = TABLE_HEIGHT + RELEASE_CLEARANCE + block.half - offset[2]
+        self.move(np.array([*target, carry_z]) + self.jitter(), rot)
+        self.move([*target, release_z], speed=0.15)
+        self.grip(0.0, steps=8)
+        self.move([*target, carry_z], speed=0.2)
+        if not self._todo or self._next_side() != self.side:
+            self.move(*self._home[self.side])  # out of the other hand's way
+        return True
+
+    def _natural_yaw(self, xy: np.ndarray) -> float:
+        """The yaw of the direction from the active arm's shoulder to ``xy``."""
+        return float(np.arctan2(*(xy - self._shoulder[self.side])[::-1]))
+
+    def _next_side(self) -> str:
+        task, data, model = self.env.task_obj, self.env.data, self.env.model
+        block = task.blocks[self._todo[0]]
+        container = data.mocap_pos[model.body(task.containers[block.color]).mocapid[0]][:2]
+        return self.side_for(data.body(block.body).xpos[:2], container)
+
     def side_for(self, block_xy: np.ndarray, container_xy: np.ndarray) -> str:
         def reach(side: str) -> float:
             shoulder = self._shoulder[side]
@@ -33,7 +77,7 @@ class G1SortExpert(SortExpert):
     def grasp_yaw(self, xy: np.ndarray, yaw: float, others: list[np.ndarray]) -> float:
         """Of the face-aligned yaws within a quarter turn of the shoulder-to-block direction, the nearest to it whose
         closing sweep misses the other blocks."""
-        natural = float(np.arctan2(*(xy - self._shoulder[self.side])[::-1]))
+        natural = self._natural_yaw(xy)
         nearest = natural + (yaw - natural + np.pi / 4) % (np.pi / 2) - np.pi / 4
         candidates = (nearest, nearest - np.pi / 2 if nearest > natural else nearest + np.pi / 2)
         for candidate in candidates:
