@@ -60,9 +60,11 @@ def test_mapping_matches_the_simulator_state(tmp_path: Path, path: Path):
     )
     rng = np.random.default_rng(0)
     expected = []
-    for _ in range(FRAMES):
+    for frame in range(FRAMES):
+        # The first frame is the reset state: its F_u, the converter's body-pose reference, is then the env's F_u
+        # at the episode start, also for an embodiment whose joints move the camera (G1's waist).
         q = env.data.qpos.copy()
-        q[addresses] += rng.uniform(-0.3, 0.3, len(addresses))
+        q[addresses] += rng.uniform(-0.3, 0.3, len(addresses)) * (frame > 0)
         env.data.qpos[:] = q
         mujoco.mj_forward(env.model, env.data)
         expected.append(env.egox_state())

@@ -33,7 +33,7 @@ def test_unsimulated_pairs_raise():
     with pytest.raises(ValueError, match="not simulated for z1"):
         EgoXEnvConfig(embodiment="z1", task="sort")
     with pytest.raises(ValueError, match="embodiment"):
-        EgoXEnvConfig(embodiment="g1")
+        EgoXEnvConfig(embodiment="human")
 
 
 @pytest.mark.parametrize(

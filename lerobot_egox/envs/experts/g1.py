@@ -97,8 +97,7 @@ class G1ScoopExpert(ScoopExpert):
     TIP_BACK = (-0.45, 0.08)
     TIP_LIFT = 0.005  # the lip rises this much while the dish tips back about it
     LANES = (-0.032, 0.012)  # the curled fingers reach past the dish on +y: the lanes keep them off the +y wall
-    START_GAP = 0.03  # the drag starts this far from the near wall: the hand behind the dish stays off the wall
-    LIP_PITCH = 0.45  # rad, front-down while dragging (the default expert's 0.12)
+    LIP_PITCH = 0.3  # rad, front-down while dragging (the default expert's 0.12)
 
     def plan(self) -> bool:
         if self._phase != "grasp":
@@ -124,7 +123,7 @@ class G1ScoopExpert(ScoopExpert):
         floor = box[2] + scoop.BOX_WALL
         dx = scoop.DISH[0]
         lip_pitch = self.LIP_PITCH + self.rng.uniform(-0.03, 0.03)
-        start_x = box[0] - scoop.BOX_INNER[0] + dx + self.START_GAP
+        start_x = box[0] - scoop.BOX_INNER[0] + dx + 0.008
         end_x = box[0] + scoop.BOX_INNER[0] - dx - 0.012
         y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
         low = floor + dx * np.sin(lip_pitch) + self.DRAG_CLEARANCE

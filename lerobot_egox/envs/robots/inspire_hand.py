@@ -123,7 +123,7 @@ def home(side: str) -> dict[str, float]:
     return values | {follower: 0.0 for follower, *_ in coupling(side)}
 
 
-def actuators_xml(side: str, kp: float = 20.0, force: float = 10.0) -> str:
+def actuators_xml(side: str, kp: float = 60.0, force: float = 15.0) -> str:
     """Force-limited position servos for the 6 actuated joints: a closed set-point on an object squeezes it."""
     return "".join(
         f'<position name="{j}" joint="{j}" kp="{kp}" dampratio="1" forcerange="{-force} {force}" ctrlrange="-0.1 1.6"/>'
