@@ -95,7 +95,7 @@ class G1ScoopExpert(ScoopExpert):
     HANDLE_DEPTH = 0.02  # palm face above the handle's centre line
     DRAG_CLEARANCE = -0.006  # the handle gives in the pinch: the lip is planned into the floor to stay on it
     TIP_BACK = (-0.45, 0.08)
-    TIP_LIFT = 0.005  # the lip rises this much while the dish tips back about it
+    TIP_LIFT = 0.005  # the lip above the drag height once tipped back
     LANES = (-0.032, 0.012)  # the curled fingers reach past the dish on +y: the lanes keep them off the +y wall
     LIP_PITCH = 0.3  # rad, front-down while dragging (the default expert's 0.12)
 
@@ -132,9 +132,10 @@ class G1ScoopExpert(ScoopExpert):
         self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
         self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
         tip_pitch, tip_speed = self.TIP_BACK
-        # Tip back about the lip, which stays on the floor: the handle end (and the curled fingers) drop less.
-        lip = np.array([end_x + dx * np.cos(lip_pitch), y, low - dx * np.sin(lip_pitch) + self.TIP_LIFT])
-        self._move_scoop(lip - dx * np.array([np.cos(tip_pitch), 0.0, -np.sin(tip_pitch)]), tip_pitch, tip_speed)
+        # Tip back with the dish frame planned as if it turned about the lip on the floor, i.e. below the floor: the
+        # rear edge is pressed down (the grasp gives), which keeps the pile at the far wall sliding into the dish.
+        tip_z = floor + self.DRAG_CLEARANCE + self.TIP_LIFT + dx * np.sin(tip_pitch)
+        self._move_scoop([end_x + dx * (np.cos(lip_pitch) - np.cos(tip_pitch)), y, tip_z], tip_pitch, speed=tip_speed)
         self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
         bin_pos = task.bin_pos(model, data)
         over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
