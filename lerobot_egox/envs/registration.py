@@ -6,7 +6,7 @@ import gymnasium as gym
 
 TASK_NAMES: tuple[str, ...] = ("sort", "scoop")
 # Simulated embodiments and the tasks each one has.
-SIMULATED: dict[str, tuple[str, ...]] = {"xarm7": ("sort", "scoop"), "z1": ("scoop",)}
+SIMULATED: dict[str, tuple[str, ...]] = {"xarm7": ("sort", "scoop"), "z1": ("scoop",), "human": ("sort", "scoop")}
 EMBODIMENT_NAMES: tuple[str, ...] = tuple(SIMULATED)
 VARIANTS: tuple[str, ...] = ("id", "ood")
 DEFAULT_EPISODE_STEPS = {"sort": 400, "scoop": 450}  # at layout.FPS (15 Hz): about 27 s and 30 s
