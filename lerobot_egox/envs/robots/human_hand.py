@@ -36,15 +36,17 @@ THUMB_RADIUS = 0.0095
 PALM_HALF = (0.045, 0.04, 0.012)
 WRIST = (-0.055, 0.0, -0.015)  # the wrist joint centre in the hand frame
 DIP_RATIO = 0.7
-FINGER_RANGES = {"abd": (-0.35, 0.35), "mcp": (-0.3, 1.6), "pip": (0.0, 1.9), "dip": (0.0, 1.4)}
+FINGER_RANGES = {"abd": (-0.35, 0.35), "mcp": (-0.3, 1.75), "pip": (0.0, 1.9), "dip": (0.0, 1.4)}
 THUMB_RANGES = {"cmc_abd": (-0.7, 0.7), "cmc_flex": (-1.2, 1.2), "mcp": (-0.2, 1.2), "ip": (-0.3, 1.4)}
 FINGER_JOINTS = ("abd", "mcp", "pip")
 THUMB_JOINTS = ("cmc_abd", "cmc_flex", "mcp", "ip")
 # Postures per digit, fingers (abd, mcp, pip), thumb (cmc_abd, cmc_flex, mcp, ip), fitted to fingertip
 # positions in the hand frame. Open (a pre-shape around an object below the palm): finger tips 6.5 cm ahead of
-# the palm centre and 5.5 cm below it, the thumb tip 4.5 cm behind and 6.5 cm below. Closed (a top-down pinch): the tips meet at
-# 6.5 cm below the palm, fingers 1.5 cm ahead of the object's centre (1 cm ahead of the palm centre), the thumb
-# 1.5 cm behind it, so that a closed hand squeezes a block of 2-5 cm between pads with bounded force.
+# the palm centre and 5.5 cm below it, the thumb tip 4.5 cm behind it and 6.5 cm below. Closed (a top-down
+# pinch), 6.5 cm below the palm: finger and thumb tips meet below the palm centre, so that a closed hand
+# squeezes any object up to 5 cm wide between pads (force-limited servos bound the squeeze). The thumb's open and
+# closed postures differ mainly in its carpometacarpal flexion, so that blends of their fingertip positions
+# retarget along a smooth path.
 OPEN = {
     "index": (0.0, 0.58, 0.93),
     "middle": (0.0, 0.5, 1.12),
@@ -53,11 +55,11 @@ OPEN = {
     "thumb": (-0.4, -0.98, 0.84, 1.1),
 }
 CLOSED = {
-    "index": (0.0, 1.33, 0.66),
-    "middle": (0.0, 1.24, 0.82),
-    "ring": (0.0, 1.21, 0.81),
-    "little": (0.0, 1.38, 0.5),
-    "thumb": (-0.62, -0.43, 0.77, 1.02),
+    "index": (0.0, 1.72, 0.42),
+    "middle": (0.0, 1.61, 0.61),
+    "ring": (0.0, 1.59, 0.6),
+    "little": (0.0, 1.72, 0.36),
+    "thumb": (-0.62, -0.45, 0.84, 0.95),
 }
 # Wrist chain joints: (suffix, type, axis, range, servo stiffness) from the world to the hand.
 WRIST_CHAIN = (
@@ -186,7 +188,7 @@ def effector(side: str) -> EndEffector:
     )
 
 
-def actuators_xml(side: str, kp: float = 10.0, force: float = 8.0) -> str:
+def actuators_xml(side: str, kp: float = 30.0, force: float = 8.0) -> str:
     """Position servos: stiff ones on the wrist chain, force-limited ones on the hand joints."""
     wrist = "".join(
         f'<position name="{side}_wrist_{suffix}" joint="{side}_wrist_{suffix}" kp="{stiffness}" dampratio="1" '
