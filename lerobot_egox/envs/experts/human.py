@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import BODY, SPEED, Expert, yaw_of
+from lerobot_egox.envs.experts.base import BODY, SCOOP_MARGIN, SPEED, Expert, yaw_of
 from lerobot_egox.envs.experts.scoop import ScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
@@ -21,7 +21,7 @@ YAW_GAIN = 0.7  # the head turns this fraction of the way toward the gaze point 
 LEAN = 0.2  # ... and shifts this fraction of the gaze point's offset from the work centre
 SWAY = (0.008, 0.03)  # m, rad: uniform random sway of each head key pose (position, yaw)
 IDLE_LEFT_HAND = np.array([0.2, 0.4, TABLE_HEIGHT + 0.1])  # palm centre of the left hand while the right scoops
-HEAD_SPEED = 0.25  # m/s (plus 0.1 m per rad) of the head between its key poses
+HEAD_SPEED = 0.4  # m/s (plus 0.1 m per rad) of the head between its key poses
 # Where the head camera looks at the start: the work centre on the table.
 WORK_CENTRE = np.array([human.EYES[0] + (human.EYES[2] - TABLE_HEIGHT) / np.tan(human.GAZE_PITCH), human.EYES[1]])
 
@@ -56,7 +56,14 @@ class HumanSortExpert(GazeMixin, SortExpert):
 
 
 class HumanScoopExpert(GazeMixin, ScoopExpert):
-    """Scoop with the right hand, with head motion; first the idle left hand is put down out of the way."""
+    """Scoop with the right hand, with head motion; first the idle left hand is put down out of the way, and
+    like a person it stops scooping once the bin holds enough (privileged particle count). A
+    fingertip grasp lets the dish turn a little in the hand, so the lip is planned slightly into the floor while
+    dragging (the hand then presses it down with bounded force), and the dish is tipped back further
+    at the far wall (it sags back about 0.1 rad in the hand while lifting its catch)."""
+
+    DRAG_CLEARANCE = -0.003
+    TIP_BACK = (-0.65, 0.1)
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = "right") -> None:
         super().__init__(env, rng, side)
@@ -66,9 +73,12 @@ class HumanScoopExpert(GazeMixin, ScoopExpert):
         if not self._left_parked:
             self._left_parked = True
             self.use("left")
-            self.move(IDLE_LEFT_HAND + self.jitter(0.01))
+            self.move(IDLE_LEFT_HAND + self.jitter(0.01), speed=0.6)
             self.use("right")
             return True
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        if self._phase == "scoop" and task.in_bin(model, data).mean() >= SCOOP_MARGIN * task.success_fraction:
+            self._phase = "return"  # enough in the bin already: the remaining planned passes are skipped
         return super().plan()
 
 
