@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from lerobot_egox import geometry
+from lerobot_egox.envs import scoop
 from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.experts.base import BODY, SCOOP_MARGIN, SPEED, Expert, yaw_of
-from lerobot_egox.envs.experts.scoop import ScoopExpert
+from lerobot_egox.envs.experts.scoop import ScoopExpert, ToolScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.robots import human
@@ -21,6 +23,10 @@ YAW_GAIN = 0.7  # the head turns this fraction of the way toward the gaze point 
 LEAN = 0.2  # ... and shifts this fraction of the gaze point's offset from the work centre
 SWAY = (0.008, 0.03)  # m, rad: uniform random sway of each head key pose (position, yaw)
 IDLE_LEFT_HAND = np.array([0.2, 0.4, TABLE_HEIGHT + 0.1])  # palm centre of the left hand while the right scoops
+TRANSIT_SPEED = 0.45  # m/s of a hand moving between places (the experts' default is 0.3)
+SCOOP_TRANSIT_GAIN = 1.4
+BACK_CLEARANCE = 0.003  # m: the back edge of a tipped-back dish above the box floor
+HAND_BELOW_PALM = 0.06  # m: how far the fingers of a hand holding the scoop reach below its palm
 HEAD_SPEED = 0.4  # m/s (plus 0.1 m per rad) of the head between its key poses
 # Where the head camera looks at the start: the work centre on the table.
 WORK_CENTRE = np.array([human.EYES[0] + (human.EYES[2] - TABLE_HEIGHT) / np.tan(human.GAZE_PITCH), human.EYES[1]])
@@ -36,10 +42,12 @@ class GazeMixin(Expert):
         self._gaze = WORK_CENTRE.copy()
 
     def move(self, pos, rot: np.ndarray | None = None, grip: float | None = None, speed: float = SPEED) -> None:
+        """Queue a hand key pose (after a gaze shift toward it if it is far from the gaze point); transit moves
+        (those at the default speed) go at a person's :data:`TRANSIT_SPEED`."""
         target = np.asarray(pos, dtype=float)
         if np.linalg.norm(target[:2] - self._gaze) > GAZE_SHIFT:
             self.look_at(target[:2])
-        super().move(target, rot, grip, speed)
+        super().move(target, rot, grip, TRANSIT_SPEED if speed == SPEED else speed)
 
     def look_at(self, point: np.ndarray) -> None:
         """Queue a head key pose turned and leaned toward the table point ``point`` (x, y), with sway."""
@@ -64,10 +72,27 @@ class HumanScoopExpert(GazeMixin, ScoopExpert):
 
     DRAG_CLEARANCE = -0.003
     TIP_BACK = (-0.65, 0.1)
+    EXTRA_PASS_BEFORE = 280  # a human pass is short enough to fit an extra pass started this late
+    LANE_RANGE, LANE_STEPS = ToolScoopExpert.LANE_RANGE, ToolScoopExpert.LANE_STEPS
+    _extra_lane = ToolScoopExpert._extra_lane  # extra passes along the fullest lane
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = "right") -> None:
         super().__init__(env, rng, side)
         self._left_parked = False
+
+    def _move_scoop(self, pos, pitch: float, speed: float = SPEED) -> None:
+        """As :meth:`ScoopExpert._move_scoop`, with two changes. The scoop is raised where needed so that the
+        hand's fingers (which hang below the handle) stay above the litter box's walls and the dish's back edge
+        above the box floor: tipping the dish back in the box would otherwise press the hand or the dish against
+        the box and turn the scoop in the fingertip grasp. The scoop's transits and pours (0.2 m/s and faster)
+        are sped up by :data:`SCOOP_TRANSIT_GAIN`; the descent, the drag and the tip-back keep their speeds."""
+        pos = np.array(pos, dtype=float)
+        box = self.env.task_obj.box_pos(self.env.model, self.env.data)
+        floor, top = box[2] + scoop.BOX_WALL, box[2] + scoop.BOX_HEIGHT
+        pos[2] = max(pos[2], floor + scoop.DISH[0] * np.sin(-pitch) + BACK_CLEARANCE)
+        palm = geometry.se3(geometry.rot_y(pitch), pos) @ self._scoop_from_palm
+        pos[2] += max(0.0, top + HAND_BELOW_PALM - palm[2, 3])
+        super()._move_scoop(pos, pitch, speed * SCOOP_TRANSIT_GAIN if speed >= 0.2 else speed)
 
     def plan(self) -> bool:
         if not self._left_parked:
