@@ -28,7 +28,7 @@ def source_features(mapping: dict) -> dict:
 def test_every_simulated_embodiment_has_an_example_mapping():
     from lerobot_egox.envs.registration import SIMULATED
 
-    assert [p.stem for p in MAPPINGS] == sorted(SIMULATED)
+    assert [p.stem for p in MAPPINGS] == sorted(set(SIMULATED) - {"human"})  # a human is no robot: no joints
 
 
 @pytest.mark.parametrize("path", MAPPINGS, ids=lambda p: p.stem)
