@@ -188,7 +188,7 @@ def effector(side: str) -> EndEffector:
     )
 
 
-def actuators_xml(side: str, kp: float = 30.0, force: float = 8.0) -> str:
+def actuators_xml(side: str, kp: float = 60.0, force: float = 15.0) -> str:
     """Position servos: stiff ones on the wrist chain, force-limited ones on the hand joints."""
     wrist = "".join(
         f'<position name="{side}_wrist_{suffix}" joint="{side}_wrist_{suffix}" kp="{stiffness}" dampratio="1" '
