@@ -25,6 +25,7 @@ SWAY = (0.008, 0.03)  # m, rad: uniform random sway of each head key pose (posit
 IDLE_LEFT_HAND = np.array([0.2, 0.4, TABLE_HEIGHT + 0.1])  # palm centre of the left hand while the right scoops
 TRANSIT_SPEED = 0.45  # m/s of a hand moving between places (the experts' default is 0.3)
 SCOOP_TRANSIT_GAIN = 1.4
+DRAG_SPEED = 0.1  # m/s: the Scoop expert's drag through the litter (and here the tip-back), kept as planned
 BACK_CLEARANCE = 0.003  # m: the back edge of a tipped-back dish above the box floor
 HAND_BELOW_PALM = 0.06  # m: how far the fingers of a hand holding the scoop reach below its palm
 HEAD_SPEED = 0.4  # m/s (plus 0.1 m per rad) of the head between its key poses
@@ -71,7 +72,7 @@ class HumanScoopExpert(GazeMixin, ScoopExpert):
     at the far wall (it sags back about 0.1 rad in the hand while lifting its catch)."""
 
     DRAG_CLEARANCE = -0.003
-    TIP_BACK = (-0.65, 0.1)
+    TIP_BACK = (-0.65, DRAG_SPEED)
     EXTRA_PASS_BEFORE = 280  # a human pass is short enough to fit an extra pass started this late
     LANE_RANGE, LANE_STEPS = ToolScoopExpert.LANE_RANGE, ToolScoopExpert.LANE_STEPS
     _extra_lane = ToolScoopExpert._extra_lane  # extra passes along the fullest lane
@@ -84,15 +85,15 @@ class HumanScoopExpert(GazeMixin, ScoopExpert):
         """As :meth:`ScoopExpert._move_scoop`, with two changes. The scoop is raised where needed so that the
         hand's fingers (which hang below the handle) stay above the litter box's walls and the dish's back edge
         above the box floor: tipping the dish back in the box would otherwise press the hand or the dish against
-        the box and turn the scoop in the fingertip grasp. The scoop's transits and pours (0.2 m/s and faster)
-        are sped up by :data:`SCOOP_TRANSIT_GAIN`; the descent, the drag and the tip-back keep their speeds."""
+        the box and turn the scoop in the fingertip grasp. Every scoop move but the drag and the tip-back (at
+        :data:`DRAG_SPEED`) is sped up by :data:`SCOOP_TRANSIT_GAIN`."""
         pos = np.array(pos, dtype=float)
         box = self.env.task_obj.box_pos(self.env.model, self.env.data)
         floor, top = box[2] + scoop.BOX_WALL, box[2] + scoop.BOX_HEIGHT
         pos[2] = max(pos[2], floor + scoop.DISH[0] * np.sin(-pitch) + BACK_CLEARANCE)
         palm = geometry.se3(geometry.rot_y(pitch), pos) @ self._scoop_from_palm
         pos[2] += max(0.0, top + HAND_BELOW_PALM - palm[2, 3])
-        super()._move_scoop(pos, pitch, speed * SCOOP_TRANSIT_GAIN if speed >= 0.2 else speed)
+        super()._move_scoop(pos, pitch, speed * SCOOP_TRANSIT_GAIN if speed > DRAG_SPEED else speed)
 
     def plan(self) -> bool:
         if not self._left_parked:
