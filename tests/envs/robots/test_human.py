@@ -48,7 +48,7 @@ def test_body_pose_action_moves_the_head_to_its_target(env):
     reached = geometry.se3_inverse(env.world_from_fu0) @ env.world_from_fu()
     np.testing.assert_allclose(reached[:3, 3], target[:3, 3], atol=3e-3)
     assert abs(np.arctan2(reached[1, 0], reached[0, 0]) - 0.3) < 0.01
-    # The hands' targets are in the target F_u: commanding the start poses there carries them along with the head.
+    # EE targets are in the current F_u: the start EE poses, commanded in the moving F_u, go along with the head.
     np.testing.assert_allclose(
         env.data.site("right_palm_site").xpos,
         target[:3, :3] @ (palm - env.world_from_fu0[:3, 3]) + env.world_from_fu0[:3, 3] + target[:3, 3],
