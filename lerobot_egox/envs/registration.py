@@ -7,6 +7,7 @@ import gymnasium as gym
 TASK_NAMES: tuple[str, ...] = ("sort", "scoop")
 # Simulated embodiments and the tasks each one has.
 SIMULATED: dict[str, tuple[str, ...]] = {
+    "human": ("sort", "scoop"),
     "g1": ("sort", "scoop"),
     "r1lite": ("sort", "scoop"),
     "xarm7": ("sort", "scoop"),
