@@ -19,7 +19,8 @@ mapping file says which columns are what and how to get end-effector poses (all 
 ``columns`` are names from the feature's ``names`` or integer indices, in the order of the embodiment's registry
 joint names; ``action_columns`` (default: the same names or indices in ``action``; ``null``: not commanded, the
 state value is used) picks the commanded values. Values are stored and fed to the model as ``value * scale +
-offset`` (defaults 1 and 0); a column can drive several model joints (mimic fingers) or none (``[]``).
+offset`` (defaults 1 and 0); a column can drive several model joints (mimic fingers) or none (``[]``); a
+mimic joint with its own law is ``{"joint": name, "ratio": r, "offset": o}`` (model value ``o + r * value``).
 ``body_joints`` (any number of columns, same form) drive model joints that are not EgoX joints, such as a mobile
 base's or a trunk's odometry modelled as joints: they only move the forward kinematics (F_u, so the body pose,
 and the EE poses), and are not stored.
@@ -97,7 +98,7 @@ class JointGroup:
 
     state_columns: np.ndarray
     action_columns: np.ndarray | None
-    model_joints: list[list[str]]
+    model_joints: list[list[tuple[str, float, float]]]  # per column: (model joint, ratio, offset)
     scale: np.ndarray
     offset: np.ndarray
 
@@ -181,7 +182,7 @@ class RobotMapping:
                     field=f"{slot}.columns",
                 )
             action_cols = group.get("action_columns", columns)
-            model_joints = [[j] if isinstance(j, str) else list(j) for j in group.get("model_joints", [])]
+            model_joints = [_model_joints(j, file, f"{slot}.model_joints") for j in group.get("model_joints", [])]
             if model_joints and len(model_joints) != len(columns):
                 raise EgoXDataError("one entry per column", file=file, field=f"{slot}.model_joints")
             mapping.groups[slot] = JointGroup(
@@ -230,6 +231,21 @@ class RobotMapping:
         return mapping
 
 
+def _model_joints(entry: str | list, file: str, where: str) -> list[tuple[str, float, float]]:
+    """One column's model joints as (name, ratio, offset): a name, or a list of names and mimic laws."""
+    out = []
+    for joint in [entry] if isinstance(entry, str) else entry:
+        if isinstance(joint, str):
+            out.append((joint, 1.0, 0.0))
+        elif isinstance(joint, dict) and isinstance(joint.get("joint"), str):
+            out.append((joint["joint"], float(joint.get("ratio", 1.0)), float(joint.get("offset", 0.0))))
+        else:
+            raise EgoXDataError(
+                f"{joint!r} is not a joint name or a {{joint, ratio, offset}} law", file=file, field=where
+            )
+    return out
+
+
 def _model_source(model: str | None, base: Path) -> str | Path | None:
     """A mapping's ``model``: a file relative to the mapping's directory, or ``egox:<embodiment>`` as is."""
     if not model:
@@ -249,13 +265,17 @@ class _Kinematics:
     def __init__(self, mapping: RobotMapping) -> None:
         self.mapping = mapping
         self.fk = ForwardKinematics(mapping.model) if mapping.model else None
-        self.slots: list[tuple[str, int, np.ndarray]] = []  # (group, column position, model qpos addresses)
+        # (group, column position, model qpos addresses, ratios, offsets)
+        self.slots: list[tuple[str, int, np.ndarray, np.ndarray, np.ndarray]] = []
         if self.fk is None:
             return
         for name, group in mapping.groups.items():
             for position, joints in enumerate(group.model_joints):
                 if joints:
-                    self.slots.append((name, position, self.fk.joint_addresses(joints)))
+                    names, ratios, offsets = zip(*joints, strict=True)
+                    self.slots.append(
+                        (name, position, self.fk.joint_addresses(list(names)), np.array(ratios), np.array(offsets))
+                    )
         self.fu = self.fk.frame(mapping.fu_frame) if mapping.fu_frame else None
         self.ee = {
             side: (self.fk.frame(e["frame"]), [self.fk.frame(k) for k in e["keypoints"] or []])
@@ -267,8 +287,8 @@ class _Kinematics:
         """``(world_from_fu, {side: (world_from_ee, world keypoints (K, 3))})`` for model-unit joint values."""
         if self.fk is None:
             return np.eye(4), {}
-        for name, position, addresses in self.slots:
-            self.fk.set_joints(addresses, np.full(len(addresses), joints[name][position]))
+        for name, position, addresses, ratios, offsets in self.slots:
+            self.fk.set_joints(addresses, offsets + ratios * joints[name][position])
         world_from_fu = np.eye(4)
         if self.fu is not None:
             world_from_fu = geometry.gravity_aligned_frame(self.fk.pose(self.fu), self.mapping.fu_forward, WORLD_UP)

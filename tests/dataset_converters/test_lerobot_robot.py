@@ -106,6 +106,10 @@ def test_next_state_actions_mask_the_last_frame(joint_space_dataset: Path, mappi
         ({"camera": "observation.images.missing"}, "camera"),
         ({"ee": {"right": {"frame": "site:ee", "keypoints": ["site:tool_tip"]}}}, "ee.right.keypoints"),
         ({"body_joints": {"columns": ["waist"]}}, "body_joints"),
+        (
+            {"robot_joints": {**MAPPING["robot_joints"], "model_joints": [[{"ratio": 2.0}]] * 6}},
+            "robot_joints.model_joints",
+        ),
     ],
 )
 def test_bad_mappings_name_the_field(joint_space_dataset: Path, mapping_file: Path, change: dict, field: str):
