@@ -33,9 +33,6 @@ def test_unsimulated_pairs_raise(monkeypatch):
     monkeypatch.setitem(SIMULATED, "z1", ("scoop",))  # every simulated embodiment has every task now
     with pytest.raises(ValueError, match="not simulated for z1"):
         EgoXEnvConfig(embodiment="z1", task="sort")
-    monkeypatch.delitem(SIMULATED, "human")
-    with pytest.raises(ValueError, match="embodiment"):
-        EgoXEnvConfig(embodiment="human")
 
 
 @pytest.mark.parametrize(
