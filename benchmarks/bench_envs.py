@@ -131,7 +131,7 @@ def main() -> None:
                         }
                         print(
                             f"{emb:10s} {task:6s} {variant:7s} {success:4d}/{len(runs):<4d} {score:6.3f} {steps:6.0f}"
-                            f"  failed seeds: {failed[:10]}"
+                            f"  failed seeds: {failed}"
                         )
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
