@@ -7,7 +7,7 @@ import numpy as np
 
 from lerobot_egox.envs import scoop
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import SPEED, SWEEP, UP, Expert, yaw_of
+from lerobot_egox.envs.experts.base import SCOOP_MARGIN, SPEED, SWEEP, UP, Expert, yaw_of
 from lerobot_egox.envs.experts.scoop import ScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
@@ -89,17 +89,29 @@ class G1SortExpert(SortExpert):
 
 
 class G1ScoopExpert(ScoopExpert):
-    """Scoop with the right hand (the ledge is on its side); the handle is grasped with the palm closer to it than a
-    cube, so that the curled fingers and the thumb meet around its sides."""
+    """Scoop with the right hand (the ledge is on its side). The curled fingers and the thumb close into a loop
+    around the handle that is about a centimetre deeper than the handle is tall, so the scoop pitches in the hand
+    until the handle wedges in the loop: the dish is planned steeply front-down and deep into the floor, and it
+    then drags with its lip on the floor at about 0.5 rad. The drag pushes the litter ahead of the lip to the far
+    wall, where the lip stops just short of the wall and the dish tips back over the pile."""
 
     HANDLE_DEPTH = 0.02  # palm face above the handle's centre line
-    DRAG_CLEARANCE = -0.006  # the handle gives in the pinch: the lip is planned into the floor to stay on it
-    TIP_BACK = (-0.45, 0.08)
+    DRAG_CLEARANCE = -0.02  # planned into the floor: the handle wedges in the loop
+    LIP_PITCH = 0.6  # rad, front-down while dragging (planned; about 0.5 reached)
+    END_GAP = 0.003  # the lip's planned gap to the far wall at the end of the drag
+    TIP_BACK = (-0.7, 0.08)  # tipped back far: the scoop sags front-down in the loose grasp when lifted
     TIP_LIFT = 0.005  # the lip above the drag height once tipped back
     LANES = (-0.032, 0.012)  # the curled fingers reach past the dish on +y: the lanes keep them off the +y wall
-    LIP_PITCH = 0.3  # rad, front-down while dragging (the default expert's 0.12)
+    LANE_STEPS = 12  # candidate lanes (within LANES) for the passes after the first
+    TRANSIT_GAIN = 1.3  # speed-up of the scoop's moves outside the litter
+    EXTRA_PASS_BEFORE = 280  # the faster transit moves fit an extra pass started this late
 
     def plan(self) -> bool:
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        if self._phase == "scoop" and task.in_bin(model, data).mean() >= SCOOP_MARGIN * task.success_fraction:
+            self._phase = "return"  # enough in the bin already: the remaining planned passes are skipped
+        if self._phase == "scoop" and len(self._lanes) < len(self.LANES):
+            self._lanes = [self._extra_lane() for _ in self._lanes]  # after the first pass: the fullest lane
         if self._phase != "grasp":
             return super().plan()
         scoop_pose = self._scoop()
@@ -113,22 +125,32 @@ class G1ScoopExpert(ScoopExpert):
         return True
 
     def _extra_lane(self) -> float:
-        return float(self.rng.uniform(self.LANES[0], self.LANES[1]))
+        """Of :attr:`LANE_STEPS` lanes spanning :attr:`LANES`, the one whose dish-wide strip holds the most
+        particles still in the box (privileged positions), with a random pick among equally full lanes."""
+        task, model, data = self.env.task_obj, self.env.model, self.env.data
+        rel = task.particle_positions(data) - task.box_pos(model, data)
+        in_box = (np.abs(rel[:, 0]) < scoop.BOX_INNER[0]) & (np.abs(rel[:, 1]) < scoop.BOX_INNER[1])
+        in_box &= rel[:, 2] < scoop.BOX_HEIGHT
+        lanes = np.linspace(*self.LANES, self.LANE_STEPS)
+        counts = np.array([(in_box & (np.abs(rel[:, 1] - lane) < scoop.DISH[1] - 0.005)).sum() for lane in lanes])
+        return float(self.rng.choice(lanes[counts == counts.max()]))
 
     def _scoop_pass(self, lane: float) -> None:
-        """:meth:`ScoopExpert._scoop_pass` with the dish pitched :attr:`LIP_PITCH` front-down while dragging: the
-        pinched handle lets the dish tip back when it lands on litter, and a steeper lip still gets under it."""
+        """:meth:`ScoopExpert._scoop_pass` with the dish pitched :attr:`LIP_PITCH` front-down and pressed
+        :attr:`DRAG_CLEARANCE` into the floor while dragging, the drag ending with the lip :attr:`END_GAP` short of
+        the far wall, and the moves outside the litter :attr:`TRANSIT_GAIN` times faster."""
         task, model, data = self.env.task_obj, self.env.model, self.env.data
         box = task.box_pos(model, data)
         floor = box[2] + scoop.BOX_WALL
         dx = scoop.DISH[0]
+        fast = self.TRANSIT_GAIN
         lip_pitch = self.LIP_PITCH + self.rng.uniform(-0.03, 0.03)
         start_x = box[0] - scoop.BOX_INNER[0] + dx + 0.008
-        end_x = box[0] + scoop.BOX_INNER[0] - dx - 0.012
+        end_x = box[0] + scoop.BOX_INNER[0] - dx * np.cos(lip_pitch) - self.END_GAP
         y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
         low = floor + dx * np.sin(lip_pitch) + self.DRAG_CLEARANCE
         top = box[2] + scoop.BOX_HEIGHT
-        self._move_scoop([start_x, y, top + 0.05], lip_pitch, speed=0.25)
+        self._move_scoop([start_x, y, top + 0.05], lip_pitch, speed=0.25 * fast)
         self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
         self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
         tip_pitch, tip_speed = self.TIP_BACK
@@ -139,9 +161,9 @@ class G1ScoopExpert(ScoopExpert):
         self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
         bin_pos = task.bin_pos(model, data)
         over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
-        self._move_scoop(over, -0.4, speed=0.25)
-        self._move_scoop(over, 0.9 + self.rng.uniform(-0.1, 0.1), speed=0.2)
-        self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2)
+        self._move_scoop(over, -0.4, speed=0.25 * fast)
+        self._move_scoop(over, 0.9 + self.rng.uniform(-0.1, 0.1), speed=0.2 * fast)
+        self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2 * fast)
 
 
 def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
