@@ -100,6 +100,7 @@ class G1ScoopExpert(ScoopExpert):
     LIP_PITCH = 0.6  # rad, front-down while dragging (planned; about 0.5 reached)
     END_GAP = 0.003  # the lip's planned gap to the far wall at the end of the drag
     TIP_BACK = (-0.7, 0.08)  # tipped back far: the scoop sags front-down in the loose grasp when lifted
+    LIFT_SPEED = 0.08  # m/s of the dish's first rise out of the box: a jerk swings the scoop in the loose grasp
     TIP_LIFT = 0.005  # the lip above the drag height once tipped back
     LANES = (-0.032, 0.012)  # the curled fingers reach past the dish on +y: the lanes keep them off the +y wall
     LANE_STEPS = 12  # candidate lanes (within LANES) for the passes after the first
@@ -158,6 +159,7 @@ class G1ScoopExpert(ScoopExpert):
         # rear edge is pressed down (the grasp gives), which keeps the pile at the far wall sliding into the dish.
         tip_z = floor + self.DRAG_CLEARANCE + self.TIP_LIFT + dx * np.sin(tip_pitch)
         self._move_scoop([end_x + dx * (np.cos(lip_pitch) - np.cos(tip_pitch)), y, tip_z], tip_pitch, speed=tip_speed)
+        self._move_scoop([end_x - 0.01, y, top + 0.03], tip_pitch, speed=self.LIFT_SPEED)  # no swing in the grasp
         self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
         bin_pos = task.bin_pos(model, data)
         over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
