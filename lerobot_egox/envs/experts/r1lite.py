@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_egox import geometry
-from lerobot_egox.envs import scoop
 from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.experts.base import BODY, SPEED, Expert
 from lerobot_egox.envs.experts.scoop import ScoopExpert
@@ -170,30 +169,12 @@ class R1LiteScoopExpert(BodyRidingExpert, ScoopExpert):
             return True
         return super().plan()
 
-    def _scoop_pass(self, lane: float) -> None:
-        """One pass (:meth:`ScoopExpert._scoop_pass`), with the base shifting toward the bin for the pour."""
-        task, model, data = self.env.task_obj, self.env.model, self.env.data
-        box = task.box_pos(model, data)
-        floor = box[2] + scoop.BOX_WALL
-        dx = scoop.DISH[0]
-        lip_pitch = 0.12 + self.rng.uniform(-0.03, 0.03)
-        start_x = box[0] - scoop.BOX_INNER[0] + dx + 0.008
-        end_x = box[0] + scoop.BOX_INNER[0] - dx - 0.012
-        y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
-        low = floor + dx * np.sin(lip_pitch) + self.DRAG_CLEARANCE
-        top = box[2] + scoop.BOX_HEIGHT
-        self._move_scoop([start_x, y, top + 0.05], lip_pitch, speed=0.25)
-        self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
-        self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
-        tip_pitch, tip_speed = self.TIP_BACK
-        self._move_scoop([end_x, y, low + 0.01], tip_pitch, speed=tip_speed)
-        self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
-        bin_pos = task.bin_pos(model, data)
+    def _before_pour(self, bin_pos: np.ndarray) -> None:
+        """The base shifts toward the bin for the pour ..."""
         self._stand(bin_pos[1] + self.POUR_Y)
-        over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
-        self._move_scoop(over, -0.4, speed=0.25)
-        self._move_scoop(over, 0.9 + self.rng.uniform(-0.1, 0.1), speed=0.2)
-        self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2)
+
+    def _after_pour(self) -> None:
+        """... and back to its work stance after it."""
         self._stand(self.WORK_Y)
 
 

@@ -85,6 +85,12 @@ class ScoopExpert(Expert):
         """The lateral offset of an extra pass from the box centre line."""
         return float(self.rng.uniform(-0.035, 0.035))
 
+    def _before_pour(self, bin_pos: np.ndarray) -> None:
+        """Called in each pass after the lift, before the dish moves over the bin (a mobile robot shifts here)."""
+
+    def _after_pour(self) -> None:
+        """Called at the end of each pass, after the pour."""
+
     def _scoop_pass(self, lane: float) -> None:
         """One pass: lower the front-down dish at the near wall, drag it to the far wall, tip it back, lift it,
         tip it out over the bin."""
@@ -105,10 +111,12 @@ class ScoopExpert(Expert):
         self._move_scoop([end_x, y, low + 0.01], tip_pitch, speed=tip_speed)
         self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
         bin_pos = task.bin_pos(model, data)
+        self._before_pour(bin_pos)
         over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
         self._move_scoop(over, -0.4, speed=0.25)
         self._move_scoop(over, 0.9 + self.rng.uniform(-0.1, 0.1), speed=0.2)
         self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2)
+        self._after_pour()
 
 
 class ToolScoopExpert(ScoopExpert):
