@@ -55,6 +55,29 @@ class Controller:
         self._actuator = np.array([model.actuator(j).id for j in joints])
         self._index = {j: i for i, j in enumerate(joints)}
         self.targets = np.zeros(len(joints))
+        self._retarget = {ee.side: self._retarget_kinematics(ee) for ee in robot.end_effectors if ee.ee_joints}
+
+    def _retarget_kinematics(self, ee: EndEffector) -> dict[str, np.ndarray]:
+        """What the retargeting of one EE reads from the kinematic model: joint addresses, limits, and the map
+        from leader joint velocities to all EE joint velocities (coupled joints fold into their leaders)."""
+        kin = self.kin
+        ids = [kin.joint(j).id for j in ee.ee_joints]
+        dofs = kin.jnt_dofadr[ids]
+        chain = np.zeros((kin.nv, len(ids)))
+        chain[dofs, np.arange(len(ids))] = 1.0
+        leader = {j: i for i, j in enumerate(ee.ee_joints)}
+        followers = []
+        for follower, lead, ratio, offset in ee.coupled:
+            chain[kin.jnt_dofadr[kin.joint(follower).id], leader[lead]] = ratio
+            followers.append((kin.jnt_qposadr[kin.joint(follower).id], leader[lead], ratio, offset))
+        return {
+            "qpos": kin.jnt_qposadr[ids],
+            "lo": kin.jnt_range[ids, 0],
+            "hi": kin.jnt_range[ids, 1],
+            "chain": chain,
+            "followers": followers,
+            "sites": [kin.site(site).id for site in ee.keypoint_sites],
+        }
 
     def joint_index(self, joints: tuple[str, ...]) -> np.ndarray:
         return np.array([self._index[j] for j in joints], dtype=int)
@@ -116,36 +139,28 @@ class Controller:
 
     def retarget(self, ee: EndEffector, keypoints: np.ndarray, q_prev: np.ndarray) -> np.ndarray:
         """EE joint angles whose keypoints best match ``keypoints`` (K, 3), warm-started at ``q_prev``."""
-        idx = np.array([self.kin.jnt_dofadr[self.kin.joint(j).id] for j in ee.ee_joints])
-        lo = np.array([self.kin.jnt_range[self.kin.joint(j).id][0] for j in ee.ee_joints])
-        hi = np.array([self.kin.jnt_range[self.kin.joint(j).id][1] for j in ee.ee_joints])
-        # d(follower)/d(leader) folds the coupled joints' Jacobian columns into their leaders'.
-        chain = np.zeros((self.kin.nv, len(idx)))
-        chain[idx, np.arange(len(idx))] = 1.0
-        leader = {j: i for i, j in enumerate(ee.ee_joints)}
-        for follower, lead, ratio, _ in ee.coupled:
-            chain[self.kin.jnt_dofadr[self.kin.joint(follower).id], leader[lead]] = ratio
-        q = np.clip(q_prev.astype(np.float64), lo, hi)
+        kin = self._retarget[ee.side]
+        q = np.clip(q_prev.astype(np.float64), kin["lo"], kin["hi"])
         jac = np.zeros((3, self.kin.nv))
         for _ in range(RETARGET_ITERATIONS):
             self._set_ee(ee, q)
             rot = self.kin_data.site(ee.ee_site).xmat.reshape(3, 3)
             err = (keypoints - self._keypoints_in_ee(ee)).reshape(-1)
             rows = []
-            for site in ee.keypoint_sites:
-                mujoco.mj_jacSite(self.kin, self.kin_data, jac, None, self.kin.site(site).id)
-                rows.append(rot.T @ jac @ chain)
+            for site in kin["sites"]:
+                mujoco.mj_jacSite(self.kin, self.kin_data, jac, None, site)
+                rows.append(rot.T @ jac @ kin["chain"])
             j = np.vstack(rows)
-            step = np.linalg.solve(j.T @ j + RETARGET_DAMPING * np.eye(len(idx)), j.T @ err)
-            q = np.clip(q + step, lo, hi)
+            step = np.linalg.solve(j.T @ j + RETARGET_DAMPING * np.eye(len(q)), j.T @ err)
+            q = np.clip(q + step, kin["lo"], kin["hi"])
         return q
 
     def _set_ee(self, ee: EndEffector, ee_q: np.ndarray) -> None:
+        kin = self._retarget[ee.side]
         qpos = self.configuration.q.copy()
-        qpos[[self.kin.jnt_qposadr[self.kin.joint(j).id] for j in ee.ee_joints]] = ee_q
-        leader = dict(zip(ee.ee_joints, ee_q, strict=True))
-        for follower, lead, ratio, offset in ee.coupled:
-            qpos[self.kin.jnt_qposadr[self.kin.joint(follower).id]] = offset + ratio * leader[lead]
+        qpos[kin["qpos"]] = ee_q
+        for address, leader, ratio, offset in kin["followers"]:
+            qpos[address] = offset + ratio * ee_q[leader]
         self.kin_data.qpos[:] = qpos
         mujoco.mj_kinematics(self.kin, self.kin_data)
         mujoco.mj_comPos(self.kin, self.kin_data)

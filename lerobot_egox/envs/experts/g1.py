@@ -7,7 +7,7 @@ import numpy as np
 
 from lerobot_egox.envs import scoop
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import SCOOP_MARGIN, SPEED, SWEEP, UP, Expert, yaw_of
+from lerobot_egox.envs.experts.base import SCOOP_MARGIN, SPEED, UP, Expert, yaw_of
 from lerobot_egox.envs.experts.scoop import ScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
@@ -80,12 +80,7 @@ class G1SortExpert(SortExpert):
         natural = self._natural_yaw(xy)
         nearest = natural + (yaw - natural + np.pi / 4) % (np.pi / 2) - np.pi / 4
         candidates = (nearest, nearest - np.pi / 2 if nearest > natural else nearest + np.pi / 2)
-        for candidate in candidates:
-            axis = np.array([np.cos(candidate), np.sin(candidate)])
-            clear = all(abs((o - xy) @ axis) > SWEEP[0] or abs(np.cross(axis, o - xy)) > SWEEP[1] for o in others)
-            if clear:
-                return float(candidate)
-        return float(candidates[0])
+        return self.first_clear_yaw(xy, candidates, others)
 
 
 class G1ScoopExpert(ScoopExpert):

@@ -25,16 +25,21 @@ class SortExpert(Expert):
         self._retries: dict[int, int] = {}
 
     @staticmethod
-    def grasp_yaw(xy: np.ndarray, yaw: float, others: list[np.ndarray]) -> float:
-        """Of the four face-aligned yaws, the smallest whose closing sweep (along the hand's x) misses the other
-        blocks."""
-        candidates = sorted((yaw + k * np.pi / 2 for k in (-2, -1, 0, 1)), key=abs)
+    def first_clear_yaw(xy: np.ndarray, candidates, others: list[np.ndarray]) -> float:
+        """The first of the ``candidates`` yaws whose closing sweep (along the hand's x) at ``xy`` misses every point
+        of ``others``; the first candidate if none does."""
         for candidate in candidates:
             axis = np.array([np.cos(candidate), np.sin(candidate)])
             clear = all(abs((o - xy) @ axis) > SWEEP[0] or abs(np.cross(axis, o - xy)) > SWEEP[1] for o in others)
             if clear:
                 return float(candidate)
         return float(candidates[0])
+
+    @staticmethod
+    def grasp_yaw(xy: np.ndarray, yaw: float, others: list[np.ndarray]) -> float:
+        """Of the four face-aligned yaws, the smallest whose closing sweep misses the other blocks."""
+        candidates = sorted((yaw + k * np.pi / 2 for k in (-2, -1, 0, 1)), key=abs)
+        return SortExpert.first_clear_yaw(xy, candidates, others)
 
     def side_for(self, block_xy: np.ndarray, container_xy: np.ndarray) -> str:
         """The end effector that moves a block: the one whose home is nearest the middle of the block's way."""
