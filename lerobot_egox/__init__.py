@@ -1,8 +1,13 @@
 """EgoX: egocentric cross-embodiment datasets, MXT+ policies and MuJoCo tasks for LeRobot.
 
-Importing this package registers the LeRobot policy types ``mxt_plus`` and ``mxt`` and the env type ``egox``.
+Importing this package registers the LeRobot policy types ``mxt_plus`` and ``mxt`` and the env type ``egox``, and
+has LeRobot decode videos with pyav, without its torchcodec error page, where torchcodec cannot load.
 """
 
 __version__ = "0.1.0"
 
-from lerobot_egox import envs, policies  # noqa: F401  (registration side effects)
+from lerobot_egox.video_backend import use_pyav_when_torchcodec_cannot_load
+
+use_pyav_when_torchcodec_cannot_load()
+
+from lerobot_egox import envs, policies  # noqa: E402, F401  (registration side effects)

@@ -24,6 +24,7 @@ from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.statistics import RunningStats
 
 ROTATION_TOLERANCE = 1e-3
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 # The AV1 encoder prints a page of configuration on every episode unless told otherwise; keep errors.
 os.environ.setdefault("SVT_LOG", "1")
 
@@ -91,16 +92,23 @@ def fill_vector(
         slot = vector.slot(name)
         flat = _flatten_slot(slot.kind, values[name], size, spec, field, where)
         flags = _validity(valid.get(name, True), size, field, where)
-        bad = flags & ~np.isfinite(flat)
+        with np.errstate(over="ignore"):  # a value beyond float32's range becomes inf here and is refused below
+            stored = flat.astype(np.float32)
+        bad = flags & ~np.isfinite(stored)
         if bad.any():
             dims = [slot.dim_names[i] for i in np.flatnonzero(bad)]
-            raise EgoXDataError(f"non-finite values in valid dimensions {dims}", field=field, **where)
+            raise EgoXDataError(
+                f"non-finite values in valid dimensions {dims} as stored in float32 (given {flat[bad].tolist()}; "
+                f"float32 holds magnitudes up to {FLOAT32_MAX:.3g})",
+                field=field,
+                **where,
+            )
         if slot.kind == "pose" and flags[3:9].all():
             error = float(geometry.rot6d_error(flat[3:9]))
             if error > ROTATION_TOLERANCE:
                 raise EgoXDataError(f"6D rotation is not orthonormal (error {error:.3g})", field=field, **where)
         start = vector.offsets[name].start
-        out[start : start + size] = np.where(flags, flat, 0.0)
+        out[start : start + size] = np.where(flags, stored, 0.0)
         mask[start : start + size] = flags
     return out, mask
 

@@ -1,4 +1,17 @@
-"""Checking a dataset on disk against the EgoX contract, reporting every violation with episode, frame and field."""
+"""Checking a dataset on disk: the stock ``LeRobotDataset`` can load it, and it keeps the EgoX contract.
+
+Every violation names the file, the episode and frame where known, and the field. The checks, in order:
+
+1. the meta files exist and parse (``meta/info.json``, ``meta/stats.json``, ``meta/egox.json``,
+   ``meta/tasks.parquet``, ``meta/episodes/``) and ``meta/info.json`` has the fields LeRobot reads;
+2. counts agree: ``info.json`` totals, ``meta/episodes`` rows and ranges, the data parquet rows, ``meta/egox.json``;
+3. data rows are in episode order with finite timestamps that follow the fps;
+4. every video file referenced by ``meta/episodes`` exists and decodes at each episode's first and last frame;
+5. statistics are finite and shaped like their feature;
+6. the EgoX contract, row by row (masks, masked zeros, finiteness, rotations, embodiment ids);
+7. when all of that passes, the stock ``LeRobotDataset`` loads the dataset and reads its first and last frame;
+   any exception it raises is reported, so nothing this module misses reaches a training run.
+"""
 
 from __future__ import annotations
 
@@ -8,12 +21,45 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from lerobot_egox import geometry, layout
 from lerobot_egox.embodiments import EMBODIMENTS, embodiment_by_id
 
 ROTATION_TOLERANCE = 1e-3
+TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobotDataset's default ``tolerance_s`` for timestamps and decoded video frames
+VIDEO_SPAN_TOLERANCE_FRAMES = 0.5  # an episode's video span may differ from length / fps by under half a frame
+MAX_MESSAGE_CHARS = 300  # an exception's message is cut to its first line and this many characters
+
+INFO_FILE = "meta/info.json"
+STATS_FILE = "meta/stats.json"
+TASKS_FILE = "meta/tasks.parquet"
+EPISODES_DIR = "meta/episodes"
+DATA_DIR = "data"
+CODEBASE_VERSION = "v3.0"
+INFO_FIELDS = {
+    "codebase_version": str,
+    "fps": int,
+    "features": dict,
+    "total_episodes": int,
+    "total_frames": int,
+    "total_tasks": int,
+    "data_path": str,
+}
+EPISODE_COLUMNS = (
+    "episode_index",
+    "length",
+    "data/chunk_index",
+    "data/file_index",
+    "dataset_from_index",
+    "dataset_to_index",
+)
+VIDEO_COLUMNS = ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
+FRAME_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+REQUIRED_STATS = ("mean", "std", "min", "max")
+VISUAL_DTYPES = ("video", "image")
 
 
 @dataclass(frozen=True)
@@ -32,22 +78,121 @@ class Violation:
         return f"{location}{' '.join(where) + ' ' if where else ''}field {self.field}: {self.message}"
 
 
-def _check_info(root: Path, info: dict) -> Iterator[Violation]:
-    file = "meta/info.json"
+def describe_error(error: BaseException) -> str:
+    """An exception as one short line: its type and the first line of its message."""
+    lines = str(error).strip().splitlines()
+    text = f"{type(error).__name__}: {lines[0] if lines else ''}"
+    return text if len(text) <= MAX_MESSAGE_CHARS else text[: MAX_MESSAGE_CHARS - 3] + "..."
+
+
+def _episode_ranges(episodes: np.ndarray) -> str:
+    """``[0, 1, 2, 5]`` as ``"0-2, 5"``."""
+    runs: list[list[int]] = []
+    for episode in sorted(int(e) for e in episodes):
+        if runs and episode == runs[-1][1] + 1:
+            runs[-1][1] = episode
+        else:
+            runs.append([episode, episode])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
+# Reading the meta files ------------------------------------------------------------------------------------------
+
+
+def _read_json(root: Path, file: str, found: list[Violation], missing: str = "missing") -> dict | None:
+    """The JSON object in ``root / file``, or None after recording why it cannot be read."""
+    path = root / file
+    if not path.is_file():
+        found.append(Violation(file, missing, file=file))
+        return None
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        found.append(Violation(file, f"cannot be read as JSON ({describe_error(err)})", file=file))
+        return None
+    if not isinstance(value, dict):
+        found.append(Violation(file, f"holds a JSON {type(value).__name__}, expected an object", file=file))
+        return None
+    return value
+
+
+def _read_parquet(root: Path, file: str, found: list[Violation], columns: tuple[str, ...]) -> pa.Table | None:
+    """The table in ``root / file`` with at least ``columns``, or None after recording why not."""
+    try:
+        table = pq.read_table(root / file)
+    except (OSError, pa.ArrowException) as err:
+        found.append(Violation(file, f"cannot be read as parquet ({describe_error(err)})", file=file))
+        return None
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        found.append(Violation(",".join(missing), "columns missing", file=file))
+        return None
+    return table
+
+
+def _check_info_fields(info: dict) -> Iterator[Violation]:
+    """The fields of ``meta/info.json`` that LeRobot needs to locate anything else."""
+    for key, kind in INFO_FIELDS.items():
+        value = info.get(key)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            yield Violation(key, f"is {value!r}, expected a JSON {kind.__name__}", file=INFO_FILE)
+        elif kind is int and value < 0:
+            yield Violation(key, f"is {value}, expected a count >= 0", file=INFO_FILE)
+    if info.get("codebase_version") != CODEBASE_VERSION:
+        yield Violation(
+            "codebase_version",
+            f"is {info.get('codebase_version')!r}; this LeRobot reads {CODEBASE_VERSION!r} (convert with "
+            "python -m lerobot.datasets.v30.convert_dataset_v21_to_v30)",
+            file=INFO_FILE,
+        )
+    features = info.get("features")
+    if not isinstance(features, dict):
+        return
+    for key, spec in features.items():
+        shape = spec.get("shape") if isinstance(spec, dict) else None
+        if not isinstance(shape, list) or not all(isinstance(n, int) and n > 0 for n in shape):
+            yield Violation(key, f"feature shape is {shape!r}, expected a list of sizes", file=INFO_FILE)
+        elif spec.get("dtype") in VISUAL_DTYPES and len(shape) != 3:
+            yield Violation(key, f"shape {shape}, expected (height, width, channels)", file=INFO_FILE)
+    templates = {"data_path": {}}
+    if any(isinstance(spec, dict) and spec.get("dtype") == "video" for spec in features.values()):
+        templates["video_path"] = {"video_key": layout.IMAGE_KEY}
+    for key, extra in templates.items():
+        template = info.get(key)
+        if not isinstance(template, str):
+            if key != "data_path":  # already reported with the other fields
+                yield Violation(key, f"is {template!r}, expected a path template for the videos", file=INFO_FILE)
+            continue
+        try:
+            template.format(chunk_index=0, file_index=0, **extra)
+        except (KeyError, IndexError, ValueError) as err:
+            yield Violation(key, f"is {template!r}, not a path template ({describe_error(err)})", file=INFO_FILE)
+
+
+# The EgoX contract in meta/info.json and meta/egox.json ----------------------------------------------------------
+
+
+def _image_size(info: dict) -> tuple[int, int]:
+    image_shape = tuple(info["features"].get(layout.IMAGE_KEY, {}).get("shape", ()))
+    return image_shape[:2] if len(image_shape) == 3 else layout.DEFAULT_IMAGE_SIZE
+
+
+def _check_info(info: dict) -> Iterator[Violation]:
+    file = INFO_FILE
     if info.get("robot_type") != layout.ROBOT_TYPE:
         yield Violation("robot_type", f"is {info.get('robot_type')!r}, expected {layout.ROBOT_TYPE!r}", file=file)
     if info.get("fps") != layout.FPS:
         yield Violation("fps", f"is {info.get('fps')}, expected {layout.FPS}", file=file)
-    features = info.get("features", {})
+    features = info["features"]
     image_shape = tuple(features.get(layout.IMAGE_KEY, {}).get("shape", ()))
-    image_size = image_shape[:2] if len(image_shape) == 3 else layout.DEFAULT_IMAGE_SIZE
+    image_size = _image_size(info)
     expected = layout.features(image_size)
     for key, spec in expected.items():
         if key not in features:
             yield Violation(key, "feature missing", file=file)
             continue
         actual = features[key]
-        dtypes = ("video", "image") if key == layout.IMAGE_KEY else (spec["dtype"],)
+        dtypes = VISUAL_DTYPES if key == layout.IMAGE_KEY else (spec["dtype"],)
         if actual.get("dtype") not in dtypes:
             yield Violation(key, f"dtype {actual.get('dtype')!r}, expected {' or '.join(dtypes)}", file=file)
         if tuple(actual.get("shape", ())) != tuple(spec["shape"]):
@@ -61,34 +206,406 @@ def _check_info(root: Path, info: dict) -> Iterator[Violation]:
         stored = video_info.get(f"video.{axis}")
         if stored is not None and stored != size:
             yield Violation(layout.IMAGE_KEY, f"video {axis} {stored} differs from feature shape {size}", file=file)
-    extra = sorted(set(features) - set(expected) - {"timestamp", "frame_index", "episode_index", "index", "task_index"})
+    extra = sorted(set(features) - set(expected) - set(FRAME_COLUMNS))
     if extra:
         yield Violation("features", f"features outside the EgoX layout {extra} (they prevent merging)", file=file)
-    if not (root / layout.EGOX_META_FILE).exists():
-        yield Violation(
-            layout.EGOX_META_FILE,
-            "missing (lerobot-edit-dataset merge drops it: merge EgoX datasets with egox-merge)",
-            file=layout.EGOX_META_FILE,
-        )
-        return
-    meta = json.loads((root / layout.EGOX_META_FILE).read_text())
+
+
+def _check_egox_meta(meta: dict, image_size: tuple[int, int], counts: dict[str, list[int]]) -> Iterator[Violation]:
+    """``meta/egox.json`` against the layout, the image feature and the per-embodiment ``counts`` in the data
+    (``name -> [episodes, frames]``)."""
     file = layout.EGOX_META_FILE
     if meta.get("egox_schema") != layout.SCHEMA_VERSION:
         yield Violation("egox_schema", f"is {meta.get('egox_schema')}, expected {layout.SCHEMA_VERSION}", file=file)
-    if tuple(meta.get("image_size", ())) != tuple(image_size):
-        yield Violation(
-            "image_size", f"{meta.get('image_size')} differs from the image feature {image_size}", file=file
-        )
+    image = meta.get("image_size")
+    if not isinstance(image, list) or tuple(image) != tuple(image_size):
+        yield Violation("image_size", f"{image} differs from the image feature {list(image_size)}", file=file)
     if meta.get("fps") != layout.FPS:
         yield Violation("fps", f"is {meta.get('fps')}, expected {layout.FPS}", file=file)
     if meta.get("layout") != layout.layout_description():
         yield Violation("layout", "slot layout differs from this version of EgoX", file=file)
-    unknown = sorted(set(meta.get("embodiments", {})) - set(EMBODIMENTS))
+    if not isinstance(meta.get("sources"), list):
+        yield Violation("sources", f"is {meta.get('sources')!r}, expected a list of sources", file=file)
+    embodiments = meta.get("embodiments")
+    if not isinstance(embodiments, dict):
+        yield Violation("embodiments", f"is {embodiments!r}, expected an object by embodiment name", file=file)
+        embodiments = {}
+    unknown = sorted(set(embodiments) - set(EMBODIMENTS))
     if unknown:
         yield Violation("embodiments", f"unknown embodiments {unknown}", file=file)
+    undescribed = sorted(set(counts) - set(embodiments))
+    if undescribed:
+        yield Violation("embodiments", f"{undescribed} are in the data but not described", file=file)
+    episodes = meta.get("episodes")
+    if not isinstance(episodes, dict):
+        yield Violation("episodes", f"is {episodes!r}, expected an object by embodiment name", file=file)
+        return
+    for name in sorted(set(episodes) | set(counts)):
+        actual = counts.get(name, [0, 0])
+        stored = episodes.get(name)
+        if not isinstance(stored, dict):
+            yield Violation(f"episodes.{name}", f"is {stored!r}; the data holds {actual[0]} episodes", file=file)
+            continue
+        for index, unit in enumerate(("episodes", "frames")):
+            if stored.get(unit) != actual[index]:
+                yield Violation(
+                    f"episodes.{name}.{unit}",
+                    f"is {stored.get(unit)!r}; the data holds {actual[index]} {unit} of {name}",
+                    file=file,
+                )
 
 
-def _columns(table, key: str, size: int) -> np.ndarray:
+# meta/tasks.parquet and meta/episodes ----------------------------------------------------------------------------
+
+
+def _read_tasks(root: Path, info: dict, found: list[Violation]) -> int | None:
+    """The number of tasks in ``meta/tasks.parquet``, after checking it against ``total_tasks``."""
+    if not (root / TASKS_FILE).is_file():
+        found.append(Violation(TASKS_FILE, "missing", file=TASKS_FILE))
+        return None
+    table = _read_parquet(root, TASKS_FILE, found, ("task_index", "task"))
+    if table is None:
+        return None
+    indices = table.column("task_index").to_numpy()
+    if not np.array_equal(np.sort(indices), np.arange(len(indices))):
+        found.append(Violation("task_index", f"is {indices.tolist()}, expected 0..{len(indices) - 1}", file=TASKS_FILE))
+    if len(indices) != info["total_tasks"]:
+        found.append(
+            Violation("total_tasks", f"is {info['total_tasks']}; {TASKS_FILE} has {len(indices)}", file=INFO_FILE)
+        )
+    return len(indices)
+
+
+@dataclass
+class _Episodes:
+    """The columns of ``meta/episodes`` that locate each episode's rows and video frames, by episode index."""
+
+    columns: dict[str, np.ndarray]
+    files: np.ndarray  # the meta/episodes file each row came from
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.columns[key]
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+
+def _read_episodes(root: Path, info: dict, found: list[Violation]) -> _Episodes | None:
+    """Every ``meta/episodes`` file, concatenated, after checking the episode ranges and the totals."""
+    paths = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
+    if not paths:
+        found.append(Violation(EPISODES_DIR, "missing: no parquet files", file=EPISODES_DIR))
+        return None
+    video_keys = [k for k, spec in info["features"].items() if spec.get("dtype") == "video"]
+    needed = (*EPISODE_COLUMNS, *(f"videos/{key}/{column}" for key in video_keys for column in VIDEO_COLUMNS))
+    columns: dict[str, list[np.ndarray]] = {c: [] for c in needed}
+    files: list[str] = []
+    for path in paths:
+        file = str(path.relative_to(root))
+        table = _read_parquet(root, file, found, needed)
+        if table is None:
+            return None
+        for column in needed:
+            columns[column].append(table.column(column).to_numpy())
+        files += [file] * table.num_rows
+    episodes = _Episodes({c: np.concatenate(parts) for c, parts in columns.items()}, np.array(files))
+    found.extend(_check_episode_ranges(root, info, episodes, video_keys))
+    in_order = len(episodes) > 0 and np.array_equal(episodes["episode_index"], np.arange(len(episodes)))
+    return episodes if in_order else None  # the later checks look episodes up by row
+
+
+def _check_episode_ranges(root: Path, info: dict, episodes: _Episodes, video_keys: list[str]) -> Iterator[Violation]:
+    count = len(episodes)
+    if count == 0:
+        yield Violation(EPISODES_DIR, "holds no episodes", file=EPISODES_DIR)
+    if count != info["total_episodes"]:
+        yield Violation("total_episodes", f"is {info['total_episodes']}; {EPISODES_DIR} has {count}", file=INFO_FILE)
+    length, start, stop = episodes["length"], episodes["dataset_from_index"], episodes["dataset_to_index"]
+    if int(length.sum()) != info["total_frames"]:
+        yield Violation(
+            "total_frames",
+            f"is {info['total_frames']}; the episodes in {EPISODES_DIR} hold {int(length.sum())}",
+            file=INFO_FILE,
+        )
+    expected_start = np.concatenate([[0], np.cumsum(length)[:-1]])
+    for row in range(count):
+        file, episode = str(episodes.files[row]), int(episodes["episode_index"][row])
+        if episode != row:
+            yield Violation(
+                "episode_index", f"is {episode} in row {row}; episodes must be 0, 1, 2, ...", row, None, file
+            )
+            continue
+        if length[row] < 1:
+            yield Violation("length", f"is {length[row]}, expected at least 1 frame", episode, None, file)
+        if start[row] != expected_start[row] or stop[row] - start[row] != length[row]:
+            yield Violation(
+                "dataset_from_index",
+                f"rows [{start[row]}, {stop[row]}) do not follow the previous episode with {length[row]} frames "
+                f"(expected [{expected_start[row]}, {expected_start[row] + length[row]}))",
+                episode,
+                None,
+                file,
+            )
+        data_file = info["data_path"].format(
+            chunk_index=int(episodes["data/chunk_index"][row]), file_index=int(episodes["data/file_index"][row])
+        )
+        if not (root / data_file).is_file():
+            yield Violation("data/file_index", f"names {data_file}, which does not exist", episode, None, file)
+        for key in video_keys:
+            span = episodes[f"videos/{key}/to_timestamp"][row] - episodes[f"videos/{key}/from_timestamp"][row]
+            if not abs(span * info["fps"] - length[row]) < VIDEO_SPAN_TOLERANCE_FRAMES:
+                yield Violation(
+                    f"videos/{key}/to_timestamp",
+                    f"video span {span:.4f} s holds {span * info['fps']:.2f} frames at {info['fps']} fps, "
+                    f"the episode has {length[row]}",
+                    episode,
+                    None,
+                    file,
+                )
+
+
+# Data parquet files ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _DataFile:
+    file: str
+    table: pa.Table
+    first_row: int  # position of its first row in the concatenation of all data files, as LeRobot reads them
+
+
+def _vector_column_problem(table: pa.Table, key: str, size: int) -> str | None:
+    kind = table.schema.field(key).type
+    if pa.types.is_fixed_size_list(kind) and kind.list_size == size:
+        return None
+    if pa.types.is_list(kind) or pa.types.is_large_list(kind):
+        lengths = pc.list_value_length(table.column(key)).to_numpy(zero_copy_only=False)
+        if (lengths == size).all():
+            return None
+    return f"stored as {kind}, expected {size} floats per row"
+
+
+def _read_data(root: Path, found: list[Violation]) -> list[_DataFile]:
+    """Every data parquet file with the frame and EgoX columns, in the order LeRobot concatenates them."""
+    paths = sorted((root / DATA_DIR).glob("*/*.parquet"))
+    if not paths:
+        found.append(Violation(DATA_DIR, "no parquet files under data/", file=DATA_DIR))
+        return []
+    columns = (*FRAME_COLUMNS, *layout.VECTORS, *layout.MASK_KEYS.values(), layout.EMBODIMENT_ID_KEY)
+    files, first_row = [], 0
+    for path in paths:
+        file = str(path.relative_to(root))
+        table = _read_parquet(root, file, found, columns)
+        if table is None:
+            return []
+        sizes = {key: vector.size for key, vector in layout.VECTORS.items()}
+        sizes |= {layout.MASK_KEYS[key]: size for key, size in sizes.items()}
+        problems = [(key, _vector_column_problem(table, key, size)) for key, size in sizes.items()]
+        for key, problem in problems:
+            if problem:
+                found.append(Violation(key, problem, file=file))
+        if any(problem for _, problem in problems):
+            return []
+        files.append(_DataFile(file, table, first_row))
+        first_row += table.num_rows
+    return files
+
+
+def _check_rows_against_episodes(
+    data: list[_DataFile], episodes: _Episodes, info: dict, num_tasks: int | None
+) -> Iterator[Violation]:
+    """Each episode's rows where ``meta/episodes`` says, in frame order, with timestamps that follow the fps."""
+    total_rows = sum(d.table.num_rows for d in data)
+    if total_rows != info["total_frames"]:
+        yield Violation(
+            "total_frames", f"is {info['total_frames']}; the data parquet files hold {total_rows} rows", file=INFO_FILE
+        )
+    fps, known = info["fps"], len(episodes)
+    for data_file in data:
+        table, file = data_file.table, data_file.file
+        episode_ids = table.column("episode_index").to_numpy()
+        frames = table.column("frame_index").to_numpy()
+        timestamps = table.column("timestamp").to_numpy().astype(np.float64)
+        positions = data_file.first_row + np.arange(table.num_rows)
+        for row in np.flatnonzero(~np.isfinite(timestamps)):
+            yield Violation("timestamp", f"is {timestamps[row]}", int(episode_ids[row]), int(frames[row]), file)
+        off = np.isfinite(timestamps) & (np.abs(timestamps - frames / fps) > TIMESTAMP_TOLERANCE_S)
+        for row in np.flatnonzero(off):
+            yield Violation(
+                "timestamp",
+                f"is {timestamps[row]:.6f} s, expected frame_index / fps = {frames[row] / fps:.6f} s",
+                int(episode_ids[row]),
+                int(frames[row]),
+                file,
+            )
+        if num_tasks is not None:
+            tasks = table.column("task_index").to_numpy()
+            for row in np.flatnonzero((tasks < 0) | (tasks >= num_tasks)):
+                yield Violation(
+                    "task_index",
+                    f"is {tasks[row]}; {TASKS_FILE} has {num_tasks} tasks",
+                    int(episode_ids[row]),
+                    int(frames[row]),
+                    file,
+                )
+        unknown = np.unique(episode_ids[(episode_ids < 0) | (episode_ids >= known)])
+        if len(unknown):
+            yield Violation(
+                "episode_index", f"episodes {_episode_ranges(unknown)} are not in {EPISODES_DIR}", file=file
+            )
+        for episode in np.unique(episode_ids[(episode_ids >= 0) & (episode_ids < known)]):
+            yield from _check_episode_rows(data_file, int(episode), episodes, info, episode_ids, positions)
+    present = np.unique(np.concatenate([d.table.column("episode_index").to_numpy() for d in data]))
+    absent = np.setdiff1d(episodes["episode_index"], present)
+    if len(absent):
+        yield Violation(
+            "episode_index", f"episodes {_episode_ranges(absent)} of {EPISODES_DIR} have no data rows", file=DATA_DIR
+        )
+
+
+def _check_episode_rows(
+    data_file: _DataFile,
+    episode: int,
+    episodes: _Episodes,
+    info: dict,
+    episode_ids: np.ndarray,
+    positions: np.ndarray,
+) -> Iterator[Violation]:
+    table, file = data_file.table, data_file.file
+    expected_file = info["data_path"].format(
+        chunk_index=int(episodes["data/chunk_index"][episode]), file_index=int(episodes["data/file_index"][episode])
+    )
+    if file != expected_file:
+        yield Violation(
+            "episode_index", f"rows are in {file}; {EPISODES_DIR} names {expected_file}", episode, None, file
+        )
+        return
+    rows = np.flatnonzero(episode_ids == episode)
+    length, start = int(episodes["length"][episode]), int(episodes["dataset_from_index"][episode])
+    if len(rows) != length:
+        yield Violation("episode_index", f"{len(rows)} rows, {EPISODES_DIR} says {length} frames", episode, None, file)
+        return
+    frames = table.column("frame_index").to_numpy()[rows]
+    if not np.array_equal(frames, np.arange(length)):
+        bad = int(np.flatnonzero(frames != np.arange(length))[0])
+        yield Violation(
+            "frame_index", f"is {frames[bad]} in row {bad} of the episode, expected {bad}", episode, bad, file
+        )
+        return
+    index = table.column("index").to_numpy()[rows]
+    expected = start + np.arange(length)
+    for name, values in (("index", index), ("row position", positions[rows])):
+        if not np.array_equal(values, expected):
+            bad = int(np.flatnonzero(values != expected)[0])
+            field = "index" if name == "index" else "episode_index"
+            yield Violation(
+                field,
+                f"{name} {values[bad]}, expected dataset_from_index + frame_index = {expected[bad]}",
+                episode,
+                bad,
+                file,
+            )
+
+
+# Videos and statistics -------------------------------------------------------------------------------------------
+
+
+def _check_videos(root: Path, info: dict, episodes: _Episodes) -> Iterator[Violation]:
+    """Every video file exists and decodes, with the feature's size, at each episode's first and last frame."""
+    from lerobot.datasets.video_utils import decode_video_frames_pyav
+
+    fps = info["fps"]
+    for key, spec in info["features"].items():
+        if spec.get("dtype") != "video":
+            continue
+        height, width = spec["shape"][:2]
+        locations: dict[str, list[int]] = {}
+        for episode in range(len(episodes)):
+            video = info["video_path"].format(
+                video_key=key,
+                chunk_index=int(episodes[f"videos/{key}/chunk_index"][episode]),
+                file_index=int(episodes[f"videos/{key}/file_index"][episode]),
+            )
+            locations.setdefault(video, []).append(episode)
+        for video, in_file in locations.items():
+            path = root / video
+            if not path.is_file() or path.stat().st_size == 0:
+                state = "missing" if not path.is_file() else "empty"
+                yield Violation(key, f"video {state}; episodes {_episode_ranges(in_file)} need it", file=video)
+                continue
+            for episode in in_file:
+                start = float(episodes[f"videos/{key}/from_timestamp"][episode])
+                last = int(episodes["length"][episode]) - 1
+                for frame in sorted({0, last}):
+                    try:
+                        decoded = decode_video_frames_pyav(
+                            path, [start + frame / fps], TIMESTAMP_TOLERANCE_S, return_uint8=True
+                        )
+                    except Exception as err:  # every decoding failure is a frame LeRobot cannot read
+                        yield Violation(key, f"frame does not decode ({describe_error(err)})", episode, frame, video)
+                        continue
+                    if tuple(decoded.shape[-2:]) != (height, width):
+                        yield Violation(
+                            key,
+                            f"decoded frame is {tuple(decoded.shape[-2:])}, feature shape is {(height, width)}",
+                            episode,
+                            frame,
+                            video,
+                        )
+
+
+def _stats_shape(spec: dict, statistic: str) -> tuple[int, ...]:
+    if statistic == "count":
+        return (1,)
+    if spec.get("dtype") in VISUAL_DTYPES:
+        return (int(spec["shape"][-1]), 1, 1)
+    return tuple(int(n) for n in spec["shape"])
+
+
+def _check_stats(stats: dict, features: dict, embodiments: set[str]) -> Iterator[Violation]:
+    """Statistics of every feature finite and shaped like the feature; the EgoX vectors' entries present, for the
+    whole dataset and for each embodiment in the data."""
+    file = STATS_FILE
+    for key, entry in stats.items():
+        spec = features.get(key.split("@")[0])
+        if spec is None:
+            continue
+        if not isinstance(entry, dict):
+            yield Violation(key, f"is {type(entry).__name__}, expected an object of statistics", file=file)
+            continue
+        names = spec.get("names") if isinstance(spec.get("names"), list) else None
+        for statistic, value in entry.items():
+            try:
+                array = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                yield Violation(f"{key}.{statistic}", "is not an array of numbers", file=file)
+                continue
+            expected = _stats_shape(spec, statistic)
+            if array.shape != expected:
+                yield Violation(f"{key}.{statistic}", f"shape {array.shape}, expected {expected}", file=file)
+                continue
+            bad = np.flatnonzero(~np.isfinite(array.reshape(-1)))
+            if len(bad):
+                dims = [names[i] if names and len(names) == array.size else i for i in bad[:5]]
+                more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+                yield Violation(f"{key}.{statistic}", f"non-finite at dimensions {dims}{more}", file=file)
+    keys = (*layout.VECTORS, *layout.MASK_KEYS.values())
+    for key in keys:
+        missing = [s for s in REQUIRED_STATS if s not in (stats.get(key) or {})]
+        if missing:
+            yield Violation(key, f"statistics {missing} missing (the normaliser needs them)", file=file)
+    for name in sorted(embodiments):
+        for key in keys:
+            if layout.embodiment_stats_key(key, name) not in stats:
+                yield Violation(
+                    layout.embodiment_stats_key(key, name), f"per-embodiment statistics missing for {name}", file=file
+                )
+
+
+# The EgoX contract, row by row -----------------------------------------------------------------------------------
+
+
+def _columns(table: pa.Table, key: str, size: int) -> np.ndarray:
     column = table.column(key).combine_chunks()
     return column.flatten().to_numpy(zero_copy_only=False).reshape(-1, size)
 
@@ -137,29 +654,16 @@ def _check_vector(
             )
 
 
-def _check_data(root: Path, stats: dict) -> Iterator[Violation]:
-    files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
-    if not files:
-        yield Violation("data", "no parquet files under data/", file="data")
-        return
-    seen_ids: set[int] = set()
-    episode_embodiment: dict[int, int] = {}
-    for path in files:
-        file = str(path.relative_to(root))
-        table = pq.read_table(path)
-        missing = [
-            k
-            for k in (*layout.VECTORS, *layout.MASK_KEYS.values(), layout.EMBODIMENT_ID_KEY)
-            if k not in table.column_names
-        ]
-        if missing:
-            yield Violation(",".join(missing), "columns missing", file=file)
-            continue
+def _check_rows(data: list[_DataFile], episode_embodiment: dict[int, int]) -> Iterator[Violation]:
+    """Embodiment ids known and constant per episode; every vector and mask row against the contract.
+    Fills ``episode_embodiment`` (episode -> embodiment id) for the per-embodiment checks."""
+    known_ids = [spec.id for spec in EMBODIMENTS.values()]
+    for data_file in data:
+        table, file = data_file.table, data_file.file
         episodes = table.column("episode_index").to_numpy()
         frames = table.column("frame_index").to_numpy()
         ids = table.column(layout.EMBODIMENT_ID_KEY).to_numpy().reshape(-1)
-        known_ids = {spec.id for spec in EMBODIMENTS.values()}
-        for row in np.flatnonzero(~np.isin(ids, list(known_ids))):
+        for row in np.flatnonzero(~np.isin(ids, known_ids)):
             yield Violation(
                 layout.EMBODIMENT_ID_KEY,
                 f"unknown embodiment id {ids[row]}",
@@ -167,7 +671,7 @@ def _check_data(root: Path, stats: dict) -> Iterator[Violation]:
                 int(frames[row]),
                 file,
             )
-        ids = np.where(np.isin(ids, list(known_ids)), ids, -1)
+        ids = np.where(np.isin(ids, known_ids), ids, -1)
         for episode, emb in zip(episodes, ids, strict=True):
             first = episode_embodiment.setdefault(int(episode), int(emb))
             if first != emb:
@@ -175,7 +679,6 @@ def _check_data(root: Path, stats: dict) -> Iterator[Violation]:
                     layout.EMBODIMENT_ID_KEY, f"changes within the episode ({first} -> {emb})", int(episode), None, file
                 )
                 episode_embodiment[int(episode)] = int(emb)
-        seen_ids.update(int(i) for i in ids if i >= 0)
         for vector in layout.VECTORS.values():
             values = _columns(table, vector.key, vector.size)
             mask = _columns(table, layout.MASK_KEYS[vector.key], vector.size)
@@ -183,28 +686,80 @@ def _check_data(root: Path, stats: dict) -> Iterator[Violation]:
             for emb_id in np.unique(ids[ids >= 0]):
                 structural[ids == emb_id] = embodiment_by_id(emb_id).structural_mask(vector.key)
             yield from _check_vector(vector.key, vector, values, mask, structural, episodes, frames, file)
-    for emb_id in sorted(seen_ids):
-        name = embodiment_by_id(emb_id).name
-        for key in (*layout.VECTORS, *layout.MASK_KEYS.values()):
-            if layout.embodiment_stats_key(key, name) not in stats:
-                yield Violation(
-                    layout.embodiment_stats_key(key, name),
-                    f"per-embodiment statistics missing for {name}",
-                    file="meta/stats.json",
-                )
 
 
-def validate_dataset(root: str | Path) -> list[Violation]:
-    """Every violation of the EgoX contract found in the dataset at ``root`` (empty when it conforms)."""
+def _embodiment_counts(data: list[_DataFile], episode_embodiment: dict[int, int]) -> dict[str, list[int]]:
+    """``name -> [episodes, frames]`` of every known embodiment in the data."""
+    counts: dict[str, list[int]] = {}
+    for data_file in data:
+        episodes, rows = np.unique(data_file.table.column("episode_index").to_numpy(), return_counts=True)
+        for episode, frames in zip(episodes, rows, strict=True):
+            if episode_embodiment.get(int(episode), -1) >= 0:
+                counts.setdefault(embodiment_by_id(episode_embodiment[int(episode)]).name, [0, 0])[1] += int(frames)
+    for emb_id in episode_embodiment.values():
+        if emb_id >= 0:
+            counts[embodiment_by_id(emb_id).name][0] += 1
+    return counts
+
+
+# The stock loader ------------------------------------------------------------------------------------------------
+
+
+def _check_lerobot_load(root: Path, episodes: _Episodes) -> Iterator[Violation]:
+    """The stock ``LeRobotDataset`` loads ``root`` and reads its first and last frame."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    try:
+        dataset = LeRobotDataset(f"local/{root.name}", root=root)
+    except Exception as err:  # whatever the stock loader raises, a training run would raise too
+        yield Violation("LeRobotDataset", f"the stock loader fails: {describe_error(err)}", file=str(root))
+        return
+    last = len(episodes) - 1
+    ends = {(0, 0, 0), (len(dataset) - 1, last, int(episodes["length"][last]) - 1)}
+    for index, episode, frame in sorted(ends):
+        try:
+            dataset[index]
+        except Exception as err:  # as above: this frame is unreadable for training
+            yield Violation(
+                "LeRobotDataset", f"reading frame {index} fails: {describe_error(err)}", episode, frame, str(root)
+            )
+
+
+def validate_dataset(root: str | Path, *, load_with_lerobot: bool = True) -> list[Violation]:
+    """Every violation found in the dataset at ``root``: empty when the stock ``LeRobotDataset`` loads it and it
+    keeps the EgoX contract. ``load_with_lerobot=False`` skips the final stock load (the other checks still run)."""
     root = Path(root)
-    info_path = root / "meta" / "info.json"
-    if not info_path.exists():
-        return [Violation("meta/info.json", "missing: not a LeRobotDataset v3.0 root", file=str(root))]
-    info = json.loads(info_path.read_text())
-    violations = list(_check_info(root, info))
-    stats_path = root / "meta" / "stats.json"
-    stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
-    if not stats:
-        violations.append(Violation("meta/stats.json", "missing or empty", file="meta/stats.json"))
-    violations.extend(_check_data(root, stats))
-    return violations
+    if not (root / INFO_FILE).is_file():
+        return [Violation(INFO_FILE, "missing: not a LeRobotDataset v3.0 root", file=str(root))]
+    found: list[Violation] = []
+    info = _read_json(root, INFO_FILE, found)
+    if info is None:
+        return found
+    found.extend(_check_info_fields(info))
+    if found:
+        return found  # without these fields nothing else can be located
+    found.extend(_check_info(info))
+    egox_meta = _read_json(
+        root,
+        layout.EGOX_META_FILE,
+        found,
+        missing="missing (lerobot-edit-dataset merge drops it: merge EgoX datasets with egox-merge)",
+    )
+    stats = _read_json(root, STATS_FILE, found)
+    num_tasks = _read_tasks(root, info, found)
+    episodes = _read_episodes(root, info, found)
+    data = _read_data(root, found)
+    if episodes is not None:
+        if data:
+            found.extend(_check_rows_against_episodes(data, episodes, info, num_tasks))
+        found.extend(_check_videos(root, info, episodes))
+    episode_embodiment: dict[int, int] = {}
+    found.extend(_check_rows(data, episode_embodiment))
+    counts = _embodiment_counts(data, episode_embodiment)
+    if stats is not None:
+        found.extend(_check_stats(stats, info["features"], set(counts)))
+    if egox_meta is not None and data:
+        found.extend(_check_egox_meta(egox_meta, _image_size(info), counts))
+    if load_with_lerobot and not found and episodes is not None:
+        found.extend(_check_lerobot_load(root, episodes))
+    return found

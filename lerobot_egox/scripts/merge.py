@@ -1,11 +1,18 @@
-"""``egox-merge --roots A B ... --out DIR``: merge EgoX datasets (LeRobot's aggregation plus meta/egox.json)."""
+"""``egox-merge --roots A B ... --out DIR``: merge EgoX datasets (LeRobot's aggregation plus meta/egox.json).
+
+Every input must pass ``egox-validate``. On any failure it prints one line naming the dataset and the problem,
+exits 1 and leaves nothing under ``--out``.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
+from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.merging import merge_datasets
+
+EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -14,7 +21,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="root of the merged dataset (must not exist)")
     parser.add_argument("--repo_id", default=None, help="repo id of the merged dataset (default local/<out name>)")
     args = parser.parse_args(argv)
-    out = merge_datasets(args.roots, args.out, args.repo_id)
+    try:
+        out = merge_datasets(args.roots, args.out, args.repo_id)
+    except (EgoXDataError, OSError) as err:
+        print(f"egox-merge: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"egox-merge: interrupted; nothing was written to {args.out}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     print(f"merged {len(args.roots)} datasets into {out}")
     return 0
 

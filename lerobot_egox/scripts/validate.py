@@ -1,4 +1,5 @@
-"""``egox-validate --root DIR``: check a dataset against the EgoX contract; non-zero exit on any violation."""
+"""``egox-validate --root DIR``: check that the stock LeRobotDataset loads a dataset and that it keeps the EgoX
+contract; every violation is printed with file, episode, frame and field, and the exit code is 1 on any."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import argparse
 import sys
 from collections import Counter
 
-from lerobot_egox.validation import validate_dataset
+from lerobot_egox.validation import describe_error, validate_dataset
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -14,7 +15,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", required=True, help="dataset root (the folder holding meta/, data/, videos/)")
     parser.add_argument("--max-report", type=int, default=200, help="violations to print (0 = all); all are counted")
     args = parser.parse_args(argv)
-    violations = validate_dataset(args.root)
+    try:
+        violations = validate_dataset(args.root)
+    except Exception as err:  # a dataset broken in a way no check foresaw: one line, never a traceback
+        print(f"egox-validate: checking {args.root} stopped: {describe_error(err)}", file=sys.stderr)
+        return 1
     limit = args.max_report or len(violations)
     for violation in violations[:limit]:
         print(violation)
