@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import av
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -510,10 +512,52 @@ def _check_episode_rows(
 # Videos and statistics -------------------------------------------------------------------------------------------
 
 
-def _check_videos(root: Path, info: dict, episodes: _Episodes) -> Iterator[Violation]:
-    """Every video file exists and decodes, with the feature's size, at each episode's first and last frame."""
+@contextmanager
+def _captured_libav_messages() -> Iterator[list[tuple[int, str, str]]]:
+    """libav's log lines ``(level, name, message)`` while decoding, kept for the report instead of printed."""
+    previous = av.logging.get_level()
+    av.logging.set_level(av.logging.ERROR)
+    try:
+        with av.logging.Capture() as messages:
+            yield messages
+    finally:
+        av.logging.set_level(previous)
+
+
+def _with_libav_message(error: str, messages: list[tuple[int, str, str]]) -> str:
+    """``error`` with libav's last log line, unless PyAV's message already carries it."""
+    last = messages[-1][2].strip() if messages else ""
+    return f"{error}; libav: {last}" if last and last not in error else error
+
+
+def _video_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be opened as a video with a video stream, or None."""
+    with _captured_libav_messages() as messages:
+        try:
+            with av.open(str(path)) as container:
+                if not container.streams.video:
+                    return "has no video stream"
+        except Exception as err:  # any failure to open is a file LeRobot cannot read
+            return f"cannot be opened ({_with_libav_message(describe_error(err), messages)})"
+    return None
+
+
+def _frame_problem(path: Path, timestamp: float, height: int, width: int) -> str | None:
+    """Why the frame at ``timestamp`` cannot be read as LeRobot reads it (pyav, its tolerance), or None."""
     from lerobot.datasets.video_utils import decode_video_frames_pyav
 
+    with _captured_libav_messages() as messages:
+        try:
+            decoded = decode_video_frames_pyav(path, [timestamp], TIMESTAMP_TOLERANCE_S, return_uint8=True)
+        except Exception as err:  # every decoding failure is a frame LeRobot cannot read
+            return f"frame does not decode ({_with_libav_message(describe_error(err), messages)})"
+    if tuple(decoded.shape[-2:]) != (height, width):
+        return f"decoded frame is {tuple(decoded.shape[-2:])}, feature shape is {(height, width)}"
+    return None
+
+
+def _check_videos(root: Path, info: dict, episodes: _Episodes) -> Iterator[Violation]:
+    """Every video file exists and decodes, with the feature's size, at each episode's first and last frame."""
     fps = info["fps"]
     for key, spec in info["features"].items():
         if spec.get("dtype") != "video":
@@ -529,29 +573,20 @@ def _check_videos(root: Path, info: dict, episodes: _Episodes) -> Iterator[Viola
             locations.setdefault(video, []).append(episode)
         for video, in_file in locations.items():
             path = root / video
+            needed = f"episodes {_episode_ranges(in_file)} need it"
             if not path.is_file() or path.stat().st_size == 0:
-                state = "missing" if not path.is_file() else "empty"
-                yield Violation(key, f"video {state}; episodes {_episode_ranges(in_file)} need it", file=video)
+                yield Violation(key, f"video {'empty' if path.is_file() else 'missing'}; {needed}", file=video)
+                continue
+            problem = _video_problem(path)
+            if problem:
+                yield Violation(key, f"video {problem}; {needed}", file=video)
                 continue
             for episode in in_file:
                 start = float(episodes[f"videos/{key}/from_timestamp"][episode])
-                last = int(episodes["length"][episode]) - 1
-                for frame in sorted({0, last}):
-                    try:
-                        decoded = decode_video_frames_pyav(
-                            path, [start + frame / fps], TIMESTAMP_TOLERANCE_S, return_uint8=True
-                        )
-                    except Exception as err:  # every decoding failure is a frame LeRobot cannot read
-                        yield Violation(key, f"frame does not decode ({describe_error(err)})", episode, frame, video)
-                        continue
-                    if tuple(decoded.shape[-2:]) != (height, width):
-                        yield Violation(
-                            key,
-                            f"decoded frame is {tuple(decoded.shape[-2:])}, feature shape is {(height, width)}",
-                            episode,
-                            frame,
-                            video,
-                        )
+                for frame in sorted({0, int(episodes["length"][episode]) - 1}):
+                    problem = _frame_problem(path, start + frame / fps, height, width)
+                    if problem:
+                        yield Violation(key, problem, episode, frame, video)
 
 
 def _stats_shape(spec: dict, statistic: str) -> tuple[int, ...]:

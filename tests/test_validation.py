@@ -1,13 +1,33 @@
+import io
 import json
+import re
 import shutil
+import tempfile
+from contextlib import redirect_stdout
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from lerobot_egox import layout
 from lerobot_egox.scripts.validate import main as validate_main
 from lerobot_egox.validation import validate_dataset
+
+DATA_FILE = "data/chunk-000/file-000.parquet"
+EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
+VIDEO_FILE = f"videos/{layout.IMAGE_KEY}/chunk-000/file-000.mp4"
+INFO_FILE, STATS_FILE, TASKS_FILE, EGOX_FILE = (
+    "meta/info.json",
+    "meta/stats.json",
+    "meta/tasks.parquet",
+    "meta/egox.json",
+)
+ANY = -1  # an Expected episode or frame that may be any number
 
 
 def copy_of(dataset, tmp_path):
@@ -115,3 +135,213 @@ def test_dataset_level_problems(two_embodiment_dataset, tmp_path):
 def test_not_a_dataset(tmp_path):
     (violation,) = validate_dataset(tmp_path)
     assert "not a LeRobotDataset" in violation.message
+
+
+def test_validation_leaves_the_dataset_untouched(two_embodiment_dataset, tmp_path):
+    root = copy_of(two_embodiment_dataset, tmp_path)
+    before = {p: p.stat().st_mtime_ns for p in root.rglob("*")}
+    assert validate_dataset(root) == []
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*")} == before
+
+
+def test_an_error_only_the_stock_loader_sees_is_reported(two_embodiment_dataset, tmp_path, capsys):
+    root = copy_of(two_embodiment_dataset, tmp_path)
+    edit_json(root / INFO_FILE, lambda info: info.update(video_files_size_in_mb=0))
+    (violation,) = validate_dataset(root)
+    assert (violation.file, violation.field) == (str(root), "LeRobotDataset")
+    assert "the stock loader fails: ValueError: video_files_size_in_mb must be positive" in violation.message
+    assert validate_main(["--root", str(root)]) == 1
+    assert "Traceback" not in capsys.readouterr().err
+
+
+# A generated malformed-input suite: each corruption breaks a copy of the dataset in a way drawn by hypothesis and
+# says which violation (file, field, and episode/frame where known) egox-validate must print for it.
+
+
+@dataclass(frozen=True)
+class Expected:
+    """A violation line egox-validate must print; ``episode``/``frame`` None when absent, ANY when any number."""
+
+    file: str
+    field: str
+    episode: int | None = None
+    frame: int | None = None
+
+    def pattern(self) -> str:
+        where = "".join(
+            "" if value is None else (rf"{name} \d+ " if value == ANY else f"{name} {value} ")
+            for name, value in (("episode", self.episode), ("frame", self.frame))
+        )
+        return rf"^{re.escape(self.file)}: {where}field {re.escape(self.field)}: "
+
+
+def edit_json(path, edit):
+    value = json.loads(path.read_text())
+    edit(value)
+    path.write_text(json.dumps(value))
+
+
+def truncate(path, keep_fraction):
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep_fraction)])
+
+
+def rewrite_data(root, edit):
+    """Replace the data file's table by ``edit(table)``."""
+    pq.write_table(edit(pq.read_table(root / DATA_FILE)), root / DATA_FILE)
+
+
+def frame_columns(root):
+    table = pq.read_table(root / DATA_FILE, columns=["episode_index", "frame_index"])
+    return table.column("episode_index").to_numpy(), table.column("frame_index").to_numpy()
+
+
+def delete_video(root, draw):
+    (root / VIDEO_FILE).unlink()
+    return [Expected(VIDEO_FILE, layout.IMAGE_KEY)]
+
+
+def truncate_video(root, draw):
+    truncate(root / VIDEO_FILE, draw(st.floats(0.2, 0.9)))  # the header survives, frames do not
+    episodes, frames = frame_columns(root)
+    return [Expected(VIDEO_FILE, layout.IMAGE_KEY, int(episodes[-1]), int(frames[-1]))]
+
+
+def overwrite_video_header(root, draw):
+    data = (root / VIDEO_FILE).read_bytes()
+    size = draw(st.integers(4, 200))
+    (root / VIDEO_FILE).write_bytes(bytes([draw(st.integers(0, 255))]) * size + data[size:])
+    return [Expected(VIDEO_FILE, layout.IMAGE_KEY)]
+
+
+def empty_video(root, draw):
+    truncate(root / VIDEO_FILE, 0.0)
+    return [Expected(VIDEO_FILE, layout.IMAGE_KEY)]
+
+
+def delete_meta_episodes(root, draw):
+    shutil.rmtree(root / "meta" / "episodes")
+    return [Expected("meta/episodes", "meta/episodes")]
+
+
+def delete_tasks(root, draw):
+    (root / TASKS_FILE).unlink()
+    return [Expected(TASKS_FILE, TASKS_FILE)]
+
+
+def drop_rows(root, draw):
+    episodes, _ = frame_columns(root)
+    rows = draw(st.sets(st.integers(0, len(episodes) - 1), min_size=1, max_size=5))
+    keep = np.setdiff1d(np.arange(len(episodes)), sorted(rows))
+    rewrite_data(root, lambda table: table.take(pa.array(keep)))
+    return [Expected(INFO_FILE, "total_frames"), Expected(DATA_FILE, "episode_index", int(episodes[min(rows)]))]
+
+
+def break_timestamp(root, draw):
+    episodes, frames = frame_columns(root)
+    row = draw(st.integers(0, len(episodes) - 1))
+    offset = draw(st.floats(2e-4, 100.0) | st.floats(-100.0, -2e-4))
+    bad = draw(st.sampled_from([np.nan, np.inf, -np.inf, None]))
+
+    def edit(table):
+        timestamps = table.column("timestamp").to_numpy().copy()
+        timestamps[row] = timestamps[row] + offset if bad is None else bad
+        return table.set_column(table.column_names.index("timestamp"), "timestamp", pa.array(timestamps))
+
+    rewrite_data(root, edit)
+    return [Expected(DATA_FILE, "timestamp", int(episodes[row]), int(frames[row]))]
+
+
+def miscount_info(root, draw):
+    field = draw(st.sampled_from(["total_frames", "total_episodes"]))
+    delta = draw(st.integers(-3, 3).filter(bool))
+    edit_json(root / INFO_FILE, lambda info: info.update({field: max(0, info[field] + delta)}))
+    return [Expected(INFO_FILE, field)]
+
+
+def miscount_egox_meta(root, draw):
+    meta = json.loads((root / EGOX_FILE).read_text())
+    name = draw(st.sampled_from(sorted(meta["episodes"])))
+    unit = draw(st.sampled_from(["episodes", "frames"]))
+    delta = draw(st.integers(-3, 3).filter(bool))
+    edit_json(root / EGOX_FILE, lambda m: m["episodes"][name].update({unit: m["episodes"][name][unit] + delta}))
+    return [Expected(EGOX_FILE, f"episodes.{name}.{unit}")]
+
+
+def _first_number_set(value, number):
+    """``value`` (a nested list of numbers) with its first number replaced."""
+    if isinstance(value, list):
+        return [_first_number_set(value[0], number), *value[1:]]
+    return number
+
+
+def break_stats(root, draw):
+    stats = json.loads((root / STATS_FILE).read_text())
+    key = draw(st.sampled_from(sorted(stats)))
+    statistic = draw(st.sampled_from(sorted(stats[key])))
+    kind = draw(st.sampled_from(["nan", "inf", "shorter", "longer"]))
+    value = stats[key][statistic]
+    stats[key][statistic] = {
+        "nan": lambda: _first_number_set(value, float("nan")),
+        "inf": lambda: _first_number_set(value, float("-inf")),
+        "shorter": lambda: value[:-1],
+        "longer": lambda: [*value, value[-1]],
+    }[kind]()
+    (root / STATS_FILE).write_text(json.dumps(stats))
+    return [Expected(STATS_FILE, f"{key}.{statistic}")]
+
+
+def garble_json(root, draw):
+    file = draw(st.sampled_from([INFO_FILE, STATS_FILE, EGOX_FILE]))
+    text = (root / file).read_text().rstrip()
+    (root / file).write_text(text[: draw(st.integers(0, len(text) - 1))])  # a strict prefix of an object
+    return [Expected(file, file)]
+
+
+def truncate_parquet(root, draw):
+    file = draw(st.sampled_from([DATA_FILE, EPISODES_FILE, TASKS_FILE]))
+    truncate(root / file, draw(st.floats(0.0, 0.99)))
+    return [Expected(file, file)]
+
+
+CORRUPTIONS = {
+    f.__name__: f
+    for f in (
+        delete_video,
+        truncate_video,
+        overwrite_video_header,
+        empty_video,
+        delete_meta_episodes,
+        delete_tasks,
+        drop_rows,
+        break_timestamp,
+        miscount_info,
+        miscount_egox_meta,
+        break_stats,
+        garble_json,
+        truncate_parquet,
+    )
+}
+
+
+@pytest.mark.parametrize("corruption", sorted(CORRUPTIONS))
+@settings(
+    max_examples=4,
+    deadline=None,
+    database=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+@given(data=st.data())
+def test_malformed_datasets_are_refused_naming_file_and_field(two_embodiment_dataset, corruption, data):
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "dataset"
+        shutil.copytree(two_embodiment_dataset, root)
+        expected = CORRUPTIONS[corruption](root, data.draw)
+        out = io.StringIO()
+        with redirect_stdout(out):
+            code = validate_main(["--root", str(root), "--max-report", "0"])
+    printed = out.getvalue()
+    assert code == 1, printed
+    for violation in expected:
+        assert re.search(violation.pattern(), printed, re.MULTILINE), f"{violation} not in:\n{printed}"
