@@ -73,13 +73,12 @@ def merge_datasets(roots: list[str | Path], out_root: str | Path, repo_id: str |
         )
         (staging / layout.EGOX_META_FILE).write_text(json.dumps(merged_meta, indent=2))
         publish(staging, out_root, overwrite=False)
-    except Exception as err:
+    except BaseException as err:  # an interruption included: nothing may stay beside --out
         shutil.rmtree(staging, ignore_errors=True)
+        if not isinstance(err, Exception):
+            raise
         raise EgoXDataError(
             f"LeRobot's aggregation of {', '.join(str(r) for r in roots)} failed: {describe_error(err)}",
             file=str(out_root),
         ) from err
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return out_root

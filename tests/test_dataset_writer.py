@@ -76,6 +76,16 @@ def test_written_frames_fill_the_layout_and_masks(tmp_path):
             "action.right_ee_pose",
             "non-finite",
         ),
+        (
+            {"action": {"right_ee_pose": np.r_[1e39, np.zeros(2), 1, 0, 0, 0, 1, 0]}},
+            "action.right_ee_pose",
+            "non-finite values in valid dimensions ['right_ee_pose.x'] as stored in float32 (given [1e+39]",
+        ),
+        (
+            {"state": dict(z1_frame()["state"], right_ee_keypoints=np.full((3, 3), -4e38))},
+            "observation.state.right_ee_keypoints",
+            "as stored in float32",
+        ),
         ({"action": {"right_ee_pose": np.r_[np.zeros(3), 1, 0, 0, 0.5, 1, 0]}}, "action.right_ee_pose", "orthonormal"),
         ({"action": {}}, "action", "missing slots ['right_ee_pose']"),
         ({"image": np.zeros((32, 32, 3), dtype=np.float32)}, "observation.images.main", "expected uint8"),

@@ -237,26 +237,42 @@ def drop_rows(root, draw):
     return [Expected(INFO_FILE, "total_frames"), Expected(DATA_FILE, "episode_index", int(episodes[min(rows)]))]
 
 
-def break_timestamp(root, draw):
+def set_timestamp(root, draw, value):
+    """Set one drawn row's timestamp to ``value(old)``; the violation expected there."""
     episodes, frames = frame_columns(root)
     row = draw(st.integers(0, len(episodes) - 1))
-    offset = draw(st.floats(2e-4, 100.0) | st.floats(-100.0, -2e-4))
-    bad = draw(st.sampled_from([np.nan, np.inf, -np.inf, None]))
 
     def edit(table):
         timestamps = table.column("timestamp").to_numpy().copy()
-        timestamps[row] = timestamps[row] + offset if bad is None else bad
+        timestamps[row] = value(timestamps[row])
         return table.set_column(table.column_names.index("timestamp"), "timestamp", pa.array(timestamps))
 
     rewrite_data(root, edit)
     return [Expected(DATA_FILE, "timestamp", int(episodes[row]), int(frames[row]))]
 
 
-def miscount_info(root, draw):
-    field = draw(st.sampled_from(["total_frames", "total_episodes"]))
+def non_finite_timestamp(root, draw):
+    bad = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+    return set_timestamp(root, draw, lambda old: bad)
+
+
+def shifted_timestamp(root, draw):
+    offset = draw(st.floats(2e-4, 100.0) | st.floats(-100.0, -2e-4))
+    return set_timestamp(root, draw, lambda old: old + offset)
+
+
+def miscount(root, draw, field):
     delta = draw(st.integers(-3, 3).filter(bool))
     edit_json(root / INFO_FILE, lambda info: info.update({field: max(0, info[field] + delta)}))
     return [Expected(INFO_FILE, field)]
+
+
+def miscount_total_frames(root, draw):
+    return miscount(root, draw, "total_frames")
+
+
+def miscount_total_episodes(root, draw):
+    return miscount(root, draw, "total_episodes")
 
 
 def miscount_egox_meta(root, draw):
@@ -275,20 +291,24 @@ def _first_number_set(value, number):
     return number
 
 
-def break_stats(root, draw):
+def edit_stats(root, draw, edit):
+    """Replace one drawn statistic by ``edit(value)``; the violation expected there."""
     stats = json.loads((root / STATS_FILE).read_text())
     key = draw(st.sampled_from(sorted(stats)))
     statistic = draw(st.sampled_from(sorted(stats[key])))
-    kind = draw(st.sampled_from(["nan", "inf", "shorter", "longer"]))
-    value = stats[key][statistic]
-    stats[key][statistic] = {
-        "nan": lambda: _first_number_set(value, float("nan")),
-        "inf": lambda: _first_number_set(value, float("-inf")),
-        "shorter": lambda: value[:-1],
-        "longer": lambda: [*value, value[-1]],
-    }[kind]()
+    stats[key][statistic] = edit(stats[key][statistic])
     (root / STATS_FILE).write_text(json.dumps(stats))
     return [Expected(STATS_FILE, f"{key}.{statistic}")]
+
+
+def non_finite_stats(root, draw):
+    bad = draw(st.sampled_from([float("nan"), float("inf"), float("-inf")]))
+    return edit_stats(root, draw, lambda value: _first_number_set(value, bad))
+
+
+def wrong_length_stats(root, draw):
+    longer = draw(st.booleans())
+    return edit_stats(root, draw, lambda value: [*value, value[-1]] if longer else value[:-1])
 
 
 def garble_json(root, draw):
@@ -314,10 +334,13 @@ CORRUPTIONS = {
         delete_meta_episodes,
         delete_tasks,
         drop_rows,
-        break_timestamp,
-        miscount_info,
+        non_finite_timestamp,
+        shifted_timestamp,
+        miscount_total_frames,
+        miscount_total_episodes,
         miscount_egox_meta,
-        break_stats,
+        non_finite_stats,
+        wrong_length_stats,
         garble_json,
         truncate_parquet,
     )
