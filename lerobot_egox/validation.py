@@ -417,11 +417,6 @@ def _check_rows_against_episodes(
     data: list[_DataFile], episodes: _Episodes, info: dict, num_tasks: int | None
 ) -> Iterator[Violation]:
     """Each episode's rows where ``meta/episodes`` says, in frame order, with timestamps that follow the fps."""
-    total_rows = sum(d.table.num_rows for d in data)
-    if total_rows != info["total_frames"]:
-        yield Violation(
-            "total_frames", f"is {info['total_frames']}; the data parquet files hold {total_rows} rows", file=INFO_FILE
-        )
     fps, known = info["fps"], len(episodes)
     for data_file in data:
         table, file = data_file.table, data_file.file

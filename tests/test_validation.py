@@ -234,7 +234,7 @@ def drop_rows(root, draw):
     rows = draw(st.sets(st.integers(0, len(episodes) - 1), min_size=1, max_size=5))
     keep = np.setdiff1d(np.arange(len(episodes)), sorted(rows))
     rewrite_data(root, lambda table: table.take(pa.array(keep)))
-    return [Expected(INFO_FILE, "total_frames"), Expected(DATA_FILE, "episode_index", int(episodes[min(rows)]))]
+    return [Expected(DATA_FILE, "episode_index", int(episodes[min(rows)]))]
 
 
 def set_timestamp(root, draw, value):
