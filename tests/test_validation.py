@@ -166,13 +166,14 @@ class Expected:
     field: str
     episode: int | None = None
     frame: int | None = None
+    message: str = ""  # the start of the message
 
     def pattern(self) -> str:
         where = "".join(
             "" if value is None else (rf"{name} \d+ " if value == ANY else f"{name} {value} ")
             for name, value in (("episode", self.episode), ("frame", self.frame))
         )
-        return rf"^{re.escape(self.file)}: {where}field {re.escape(self.field)}: "
+        return rf"^{re.escape(self.file)}: {where}field {re.escape(self.field)}: {re.escape(self.message)}"
 
 
 def edit_json(path, edit):
@@ -198,25 +199,25 @@ def frame_columns(root):
 
 def delete_video(root, draw):
     (root / VIDEO_FILE).unlink()
-    return [Expected(VIDEO_FILE, layout.IMAGE_KEY)]
+    return [Expected(VIDEO_FILE, layout.IMAGE_KEY, message="video missing")]
 
 
 def truncate_video(root, draw):
     truncate(root / VIDEO_FILE, draw(st.floats(0.2, 0.9)))  # the header survives, frames do not
     episodes, frames = frame_columns(root)
-    return [Expected(VIDEO_FILE, layout.IMAGE_KEY, int(episodes[-1]), int(frames[-1]))]
+    return [Expected(VIDEO_FILE, layout.IMAGE_KEY, int(episodes[-1]), int(frames[-1]), "frame does not decode")]
 
 
 def overwrite_video_header(root, draw):
     data = (root / VIDEO_FILE).read_bytes()
     size = draw(st.integers(4, 200))
     (root / VIDEO_FILE).write_bytes(bytes([draw(st.integers(0, 255))]) * size + data[size:])
-    return [Expected(VIDEO_FILE, layout.IMAGE_KEY)]
+    return [Expected(VIDEO_FILE, layout.IMAGE_KEY, message="video cannot be opened")]
 
 
 def empty_video(root, draw):
     truncate(root / VIDEO_FILE, 0.0)
-    return [Expected(VIDEO_FILE, layout.IMAGE_KEY)]
+    return [Expected(VIDEO_FILE, layout.IMAGE_KEY, message="video empty")]
 
 
 def delete_meta_episodes(root, draw):
@@ -259,6 +260,37 @@ def non_finite_timestamp(root, draw):
 def shifted_timestamp(root, draw):
     offset = draw(st.floats(2e-4, 100.0) | st.floats(-100.0, -2e-4))
     return set_timestamp(root, draw, lambda old: old + offset)
+
+
+def stretch_video_span(root, draw):
+    table = pq.read_table(root / EPISODES_FILE)
+    episode = draw(st.integers(0, table.num_rows - 1))
+    frames = draw(st.integers(1, 10) | st.integers(-10, -1))
+    column = f"videos/{layout.IMAGE_KEY}/to_timestamp"
+    stops = table.column(column).to_numpy().copy()
+    stops[episode] += frames / layout.FPS
+    pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(stops)), root / EPISODES_FILE)
+    return [Expected(EPISODES_FILE, column, episode, message="video span")]
+
+
+def unknown_task_index(root, draw):
+    episodes, frames = frame_columns(root)
+    row = draw(st.integers(0, len(episodes) - 1))
+    task = draw(st.integers(2, 100) | st.integers(-100, -1))  # the dataset has tasks 0 and 1
+
+    def edit(table):
+        tasks = table.column("task_index").to_numpy().copy()
+        tasks[row] = task
+        return table.set_column(table.column_names.index("task_index"), "task_index", pa.array(tasks))
+
+    rewrite_data(root, edit)
+    return [Expected(DATA_FILE, "task_index", int(episodes[row]), int(frames[row]))]
+
+
+def drop_info_field(root, draw):
+    field = draw(st.sampled_from(["codebase_version", "fps", "features", "total_frames", "total_tasks", "data_path"]))
+    edit_json(root / INFO_FILE, lambda info: info.pop(field))
+    return [Expected(INFO_FILE, field, message="is None")]
 
 
 def miscount(root, draw, field):
@@ -339,6 +371,9 @@ CORRUPTIONS = {
         miscount_total_frames,
         miscount_total_episodes,
         miscount_egox_meta,
+        stretch_video_span,
+        unknown_task_index,
+        drop_info_field,
         non_finite_stats,
         wrong_length_stats,
         garble_json,
