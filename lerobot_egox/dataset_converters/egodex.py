@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_egox import layout
-from lerobot_egox.dataset_converters.hand_tracking import HandTrackingEpisode, check_array, human_frames
+from lerobot_egox.dataset_converters.hand_tracking import HandTrackingEpisode, human_frames
 from lerobot_egox.dataset_converters.run import SourceEpisode
+from lerobot_egox.dataset_converters.source_checks import check_array, check_confidence_threshold, check_regular_file
 from lerobot_egox.errors import EgoXDataError
 
 EGODEX_FPS = 30.0
@@ -34,18 +35,27 @@ def find_episodes(src: str | Path) -> list[Path]:
     return sorted(src.rglob("*.hdf5"))
 
 
-def _text(value: object) -> str:
-    value = value.item() if isinstance(value, np.ndarray) else value
-    return (value.decode() if isinstance(value, bytes) else str(value)).strip()
+def _text(value: object, path: Path, key: str) -> str:
+    value = value.item() if isinstance(value, np.ndarray) and value.size == 1 else value
+    if isinstance(value, bytes):
+        try:
+            value = value.decode()
+        except UnicodeDecodeError:
+            raise EgoXDataError("text is not UTF-8", file=str(path), field=key) from None
+    if not isinstance(value, str):
+        raise EgoXDataError(f"must be a string, got {value!r}", file=str(path), field=key)
+    return value.strip()
 
 
 def task_description(attrs: dict, path: Path) -> str:
     """The task text of an EgoDex file; the task folder name (underscores as spaces) when no attribute has one."""
     choice = attrs.get("which_llm_description")
+    if choice is not None and np.asarray(choice).dtype.kind not in "iuf":
+        raise EgoXDataError(f"must be 1 or 2, got {choice!r}", file=str(path), field="which_llm_description")
     keys = ["llm_description2", "llm_description"] if choice is not None and int(choice) == 2 else []
     for key in [*keys, "llm_description", "description"]:
-        if key in attrs and _text(attrs[key]):
-            return _text(attrs[key])
+        if key in attrs and _text(attrs[key], path, key):
+            return _text(attrs[key], path, key)
     return path.parent.name.replace("_", " ")
 
 
@@ -53,28 +63,37 @@ def load_egodex(path: str | Path, camera_convention: str = "opencv", fps: float 
     """Read one EgoDex HDF5 file (and locate its video) as a :class:`HandTrackingEpisode`."""
     import h5py
 
-    path = Path(path)
+    path = check_regular_file(path)
     file = str(path)
     try:
         handle = h5py.File(path, "r")
     except OSError as err:
-        raise EgoXDataError(f"unreadable HDF5: {err}", file=file) from None
+        raise EgoXDataError(f"unreadable HDF5 (corrupt or not HDF5): {err}", file=file) from None
     with handle:
-        transforms = handle.get("transforms")
-        if transforms is None:
+
+        def read(name: str) -> np.ndarray | None:
+            """The dataset ``name``, or None when absent; a corrupt entry or a group is an error naming it."""
+            try:
+                if name not in handle:
+                    return None
+                item = handle[name]
+                if not isinstance(item, h5py.Dataset):
+                    raise EgoXDataError("is a group, expected a dataset", file=file, field=name)
+                return item[()]
+            except (OSError, ValueError, TypeError, KeyError) as err:
+                raise EgoXDataError(f"unreadable entry (corrupt file?): {err}", file=file, field=name) from None
+
+        if not isinstance(handle.get("transforms"), h5py.Group):
             raise EgoXDataError("missing group", file=file, field="transforms")
-        confidences = handle.get("confidences")
+        has_confidences = isinstance(handle.get("confidences"), h5py.Group)
 
         def transform(joint: str, n: int | None) -> np.ndarray:
-            return check_array(
-                transforms[joint][()] if joint in transforms else None, f"transforms/{joint}", (n, 4, 4), file
-            )
+            return check_array(read(f"transforms/{joint}"), f"transforms/{joint}", (n, 4, 4), file)
 
         def confidence(joint: str, n: int) -> np.ndarray:
-            if confidences is None:
+            if not has_confidences:
                 return np.ones(n)
-            value = confidences[joint][()] if joint in confidences else None
-            return check_array(value, f"confidences/{joint}", (n,), file)
+            return check_array(read(f"confidences/{joint}"), f"confidences/{joint}", (n,), file)
 
         camera = transform("camera", None)
         n = len(camera)
@@ -84,18 +103,22 @@ def load_egodex(path: str | Path, camera_convention: str = "opencv", fps: float 
             tips[side] = np.stack([transform(f"{side}{j}", n)[:, :3, 3] for j in FINGERTIP_JOINTS], axis=1)
             wrist_conf[side] = confidence(f"{side}Hand", n)
             tip_conf[side] = np.stack([confidence(f"{side}{j}", n) for j in FINGERTIP_JOINTS], axis=1)
-        intrinsics = handle.get("camera/intrinsic")
+        intrinsics = read("camera/intrinsic")
+        try:
+            attrs = dict(handle.attrs)
+        except (OSError, ValueError, TypeError) as err:
+            raise EgoXDataError(f"unreadable attributes (corrupt file?): {err}", file=file, field="attrs") from None
         return HandTrackingEpisode(
             file=file,
             video=path.with_suffix(".mp4"),
             fps=fps,
-            task=task_description(dict(handle.attrs), path),
+            task=task_description(attrs, path),
             world_from_camera=camera,
             wrists=wrists,
             fingertips=tips,
             wrist_confidence=wrist_conf,
             fingertip_confidence=tip_conf,
-            intrinsics=None if intrinsics is None else check_array(intrinsics[()], "camera/intrinsic", (3, 3), file),
+            intrinsics=None if intrinsics is None else check_array(intrinsics, "camera/intrinsic", (3, 3), file),
             camera_convention=camera_convention,
             world_up=WORLD_UP,
         )
@@ -106,6 +129,7 @@ def source_episodes(
 ) -> list[SourceEpisode]:
     """The EgoDex files under ``src`` as conversion inputs, named by their path relative to ``src``."""
     src = Path(src)
+    check_confidence_threshold(confidence_threshold)
     return [
         SourceEpisode(
             name=str(path.relative_to(src)),

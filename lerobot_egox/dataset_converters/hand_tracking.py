@@ -27,6 +27,8 @@ A side whose three keys are all absent is treated as never tracked.
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import partial
@@ -38,6 +40,14 @@ import numpy as np
 from lerobot_egox import geometry, layout
 from lerobot_egox.dataset_converters.resampling import resample_indices
 from lerobot_egox.dataset_converters.run import SourceEpisode
+from lerobot_egox.dataset_converters.source_checks import (
+    check_array,
+    check_confidence_threshold,
+    check_fps,
+    check_output_values,
+    check_regular_file,
+    check_rigid,
+)
 from lerobot_egox.dataset_converters.video import VIDEO_FIELD, iter_frames, video_info
 from lerobot_egox.errors import EgoXDataError
 
@@ -56,22 +66,6 @@ CAMERA_FORWARD = {"opencv": np.array([0.0, 0.0, 1.0]), "opengl": np.array([0.0, 
 # Axis flips from a convention's camera frame to the OpenCV camera frame (used for projection).
 _TO_OPENCV = {"opencv": np.array([1.0, 1.0, 1.0]), "opengl": np.array([1.0, -1.0, -1.0])}
 MIN_FRONT_FRACTION = 0.5
-
-
-def check_array(value: Any, name: str, shape: tuple[int | None, ...], file: str) -> np.ndarray:
-    """``value`` as a float64 array of ``shape`` (``None`` = any size) with finite entries, or an EgoXDataError
-    naming the file, the field and the first bad frame."""
-    if value is None:
-        raise EgoXDataError("missing", file=file, field=name)
-    array = np.asarray(value, dtype=np.float64)
-    if array.ndim != len(shape) or any(e is not None and e != s for e, s in zip(shape, array.shape, strict=True)):
-        expected = "(" + ", ".join("N" if e is None else str(e) for e in shape) + ")"
-        raise EgoXDataError(f"shape {array.shape}, expected {expected}", file=file, field=name)
-    finite = np.isfinite(array).reshape(len(array), -1).all(axis=1) if array.ndim else np.isfinite(array)
-    if not np.all(finite):
-        frame = int(np.flatnonzero(~finite)[0]) if array.ndim else None
-        raise EgoXDataError("non-finite value (NaN or inf)", file=file, frame=frame, field=name)
-    return array
 
 
 @dataclass
@@ -101,19 +95,19 @@ class HandTrackingEpisode:
         return len(self.world_from_camera)
 
     def check(self) -> None:
-        """Raise an EgoXDataError naming file and field for inconsistent content."""
+        """Raise an EgoXDataError naming file, frame and field for inconsistent content."""
         n = self.num_frames
         check_array(self.world_from_camera, "camera_pose", (None, 4, 4), self.file)
         if n < 2:
             raise EgoXDataError(f"{n} frames; at least 2 are needed", file=self.file, field="camera_pose")
+        check_rigid(self.world_from_camera, "camera_pose", self.file)
         if self.camera_convention not in CAMERA_FORWARD:
             raise EgoXDataError(
                 f"unknown camera convention {self.camera_convention!r}; use one of {sorted(CAMERA_FORWARD)}",
                 file=self.file,
                 field="camera_convention",
             )
-        if not self.fps > 0:
-            raise EgoXDataError(f"fps must be positive, got {self.fps}", file=self.file, field="fps")
+        check_fps(self.fps, self.file)
         if not self.task:
             raise EgoXDataError("empty task description", file=self.file, field="task")
         if not self.wrists:
@@ -126,8 +120,25 @@ class HandTrackingEpisode:
                 (f"{side}_fingertip_confidence", self.fingertip_confidence[side], (n, 5)),
             ):
                 check_array(value, name, shape, self.file)
+            check_rigid(self.wrists[side], f"{side}_wrist_pose", self.file)
+            for name, confidence in (
+                (f"{side}_wrist_confidence", self.wrist_confidence[side]),
+                (f"{side}_fingertip_confidence", self.fingertip_confidence[side]),
+            ):
+                outside = ((confidence < 0) | (confidence > 1)).reshape(n, -1).any(axis=1)
+                if outside.any():
+                    frame = int(np.flatnonzero(outside)[0])
+                    raise EgoXDataError(
+                        f"confidence {confidence[frame].max():g} is outside [0, 1]; rescale the tracker's scores",
+                        file=self.file,
+                        frame=frame,
+                        field=name,
+                    )
         if self.intrinsics is not None:
             check_array(self.intrinsics, "intrinsics", (3, 3), self.file)
+        check_array(self.world_up, "world_up", (3,), self.file)
+        if not np.linalg.norm(self.world_up) > 0:
+            raise EgoXDataError("the up direction is the zero vector", file=self.file, field="world_up")
 
 
 def _project_visible(
@@ -149,6 +160,7 @@ def human_frames(
     episode: HandTrackingEpisode, image_size: tuple[int, int], confidence_threshold: float
 ) -> Iterator[dict]:
     """Yield the ``EgoXDatasetWriter.add_frame`` arguments of one human episode, resampled to ``layout.FPS``."""
+    check_confidence_threshold(confidence_threshold)
     episode.check()
     num_video, video_h, video_w = video_info(episode.video)
     if num_video != episode.num_frames:
@@ -205,6 +217,8 @@ def human_frames(
                 values[f"{side}_ee_keypoints"] = tips[side][t] if usable else None
                 if usable:
                     valid[f"{side}_ee_keypoints"] = np.repeat(tips_ok[side][t], 3)
+        check_output_values(state, episode.file, int(idx[k]))
+        check_output_values(action, episode.file, int(idx[k]))
         yield {
             "embodiment": EMBODIMENT,
             "image": image,
@@ -217,32 +231,45 @@ def human_frames(
 
 
 class _Fields:
-    """Uniform read access to the keys of an npz archive or an HDF5 file (datasets first, then attributes)."""
+    """Uniform read access to the keys of an npz archive or an HDF5 file (datasets first, then attributes); a
+    corrupt file or entry raises an EgoXDataError naming the file and the key."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        if path.suffix == ".npz":
-            self._npz = np.load(path, allow_pickle=False)
-            self._h5 = None
-        else:
-            import h5py
+        check_regular_file(path)
+        try:
+            if path.suffix == ".npz":
+                self._npz, self._h5 = np.load(path, allow_pickle=False), None
+            else:
+                import h5py
 
-            self._npz = None
-            self._h5 = h5py.File(path, "r")
+                self._npz, self._h5 = None, h5py.File(path, "r")
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise EgoXDataError(f"unreadable (corrupt or not {path.suffix}): {err}", file=str(path)) from None
 
     def get(self, name: str) -> Any:
-        if self._npz is not None:
-            return self._npz[name] if name in self._npz.files else None
-        if name in self._h5:
-            return self._h5[name][()]
-        return self._h5.attrs.get(name)
+        try:
+            if self._npz is not None:
+                return self._npz[name] if name in self._npz.files else None
+            if name in self._h5:
+                return self._h5[name][()]
+            return self._h5.attrs.get(name)
+        except (OSError, ValueError, EOFError, TypeError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+            raise EgoXDataError(f"unreadable entry (corrupt file?): {err}", file=str(self.path), field=name) from None
 
     def text(self, name: str) -> str | None:
         value = self.get(name)
         if value is None:
             return None
-        value = value.item() if isinstance(value, np.ndarray) else value
-        return value.decode() if isinstance(value, bytes) else str(value)
+        value = value.item() if isinstance(value, np.ndarray) and value.size == 1 else value
+        if isinstance(value, bytes):
+            try:
+                return value.decode()
+            except UnicodeDecodeError:
+                raise EgoXDataError("text is not UTF-8", file=str(self.path), field=name) from None
+        if not isinstance(value, str):
+            raise EgoXDataError(f"must be a string, got {value!r}", file=str(self.path), field=name)
+        return value
 
     def close(self) -> None:
         (self._npz or self._h5).close()
@@ -252,10 +279,7 @@ def load_hand_tracking(path: str | Path) -> HandTrackingEpisode:
     """Read one episode of the generic hand-tracking format (see the module docstring)."""
     path = Path(path)
     file = str(path)
-    try:
-        fields = _Fields(path)
-    except (OSError, ValueError) as err:
-        raise EgoXDataError(f"unreadable: {err}", file=file) from None
+    fields = _Fields(path)
     try:
         camera = check_array(fields.get("camera_pose"), "camera_pose", (None, 4, 4), file)
         n = len(camera)
@@ -268,7 +292,7 @@ def load_hand_tracking(path: str | Path) -> HandTrackingEpisode:
             wrists[side] = check_array(values[0], names[0], (n, 4, 4), file)
             keypoints = check_array(values[1], names[1], (n, len(KEYPOINTS_21), 3), file)
             tips[side] = keypoints[:, FINGERTIP_INDICES]
-            confidence = np.ones(n) if values[2] is None else np.asarray(values[2], dtype=np.float64)
+            confidence = np.ones(n) if values[2] is None else np.asarray(values[2])
             if confidence.shape == (n,):
                 confidence = np.repeat(confidence[:, None], len(KEYPOINTS_21), axis=1)
             confidence = check_array(confidence, names[2], (n, len(KEYPOINTS_21)), file)
@@ -277,13 +301,14 @@ def load_hand_tracking(path: str | Path) -> HandTrackingEpisode:
         fps = fields.get("fps")
         if fps is None:
             raise EgoXDataError("missing", file=file, field="fps")
+        fps = check_fps(fps, file)
         intrinsics = fields.get("intrinsics")
         world_up = fields.get("world_up")
         video = fields.text("video")
         return HandTrackingEpisode(
             file=file,
             video=path.parent / video if video else path.with_suffix(".mp4"),
-            fps=float(np.asarray(fps).item()),
+            fps=fps,
             task=fields.text("task") or "",
             world_from_camera=camera,
             wrists=wrists,
@@ -305,10 +330,11 @@ def source_episodes(src: str | Path, image_size: tuple[int, int], confidence_thr
     """Generic hand-tracking files (``src`` itself or every ``*.npz``/``*.hdf5``/``*.h5`` under it) as conversion
     inputs, named by their path relative to ``src``."""
     src = Path(src)
-    if src.is_file():
-        paths, base = [src], src.parent
-    elif src.is_dir():
+    check_confidence_threshold(confidence_threshold)
+    if src.is_dir():
         paths, base = sorted(p for p in src.rglob("*") if p.suffix in GENERIC_SUFFIXES), src
+    elif src.exists():
+        paths, base = [check_regular_file(src)], src.parent
     else:
         raise FileNotFoundError(f"hand-tracking source {src} does not exist")
     return [

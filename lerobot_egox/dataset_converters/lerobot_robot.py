@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -46,15 +46,25 @@ import numpy as np
 
 from lerobot_egox import geometry, layout
 from lerobot_egox.dataset_converters.kinematics import EGOX_MODEL_PREFIX, ForwardKinematics
-from lerobot_egox.dataset_converters.lerobot_source import LeRobotSource
+from lerobot_egox.dataset_converters.lerobot_source import INFO_FILE, LeRobotSource
 from lerobot_egox.dataset_converters.resampling import resample_indices
 from lerobot_egox.dataset_converters.run import SourceEpisode
+from lerobot_egox.dataset_converters.source_checks import (
+    check_fps,
+    check_number,
+    check_output_values,
+    check_regular_file,
+)
 from lerobot_egox.embodiments import EmbodimentSpec, get_embodiment
 from lerobot_egox.errors import EgoXDataError
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
 BODY_JOINTS = "body_joints"  # the mapping group of model joints that only move the kinematics
 POSE_FORMATS = {"pose9": 9, "xyz_quat": 7}
+ABSENT = -1  # the column index of a joint the source lacks (``null`` in ``columns``)
+CAMERA_FORWARD = np.array([0.0, 0.0, -1.0])  # MuJoCo cameras look along their -z axis
+FRAME_FORWARD = np.array([1.0, 0.0, 0.0])  # sites and bodies: x forward
+_MIMIC_KEYS = {"joint", "ratio", "offset"}
 _MAPPING_KEYS = {
     "camera",
     "model",
@@ -71,30 +81,56 @@ _MAPPING_KEYS = {
 }
 
 
-def _flat_names(feature: dict | None) -> list[str]:
-    names = (feature or {}).get("names") or []
-    if isinstance(names, dict):  # older datasets: {"motors": [...]}
-        names = next(iter(names.values()), [])
-    return [str(n) for n in names]
+def _flat_names(feature: dict) -> list[str]:
+    """A feature's per-dimension names: a list, a nested list (``[[...]]``) or ``{"motors": [...]}``."""
+    names = feature.get("names") or []
+    while isinstance(names, dict) or (isinstance(names, list) and len(names) == 1 and isinstance(names[0], list)):
+        names = next(iter(names.values()), []) if isinstance(names, dict) else names[0]
+    return [str(n) for n in names] if isinstance(names, list) else []
 
 
-def _resolve(columns: list, names: list[str], size: int, where: str, file: str) -> np.ndarray:
+def _resolve(columns: object, feature: str, features: dict, where: str, file: str) -> np.ndarray:
+    """Column indices of ``columns`` (names from the feature's ``names`` or integer indices) in ``feature``;
+    ``null`` (absent from the source) resolves to :data:`ABSENT`."""
+    if not isinstance(columns, list):
+        raise EgoXDataError(f"must be a list of column names or indices, got {columns!r}", file=file, field=where)
+    names, size = _flat_names(features[feature]), int(features[feature]["shape"][0])
     out = []
-    for column in columns:
-        if isinstance(column, str):
+    for position, column in enumerate(columns):
+        if column is None:
+            out.append(ABSENT)
+        elif isinstance(column, str):
             if column not in names:
-                raise EgoXDataError(f"no column named {column!r}; names are {names}", file=file, field=where)
+                raise EgoXDataError(
+                    f"no column named {column!r} in {feature}; its names are {names}", file=file, field=where
+                )
             out.append(names.index(column))
-        elif isinstance(column, int) and 0 <= column < size:
+        elif isinstance(column, int) and not isinstance(column, bool) and 0 <= column < size:
             out.append(column)
         else:
-            raise EgoXDataError(f"column {column!r} is not a name or an index below {size}", file=file, field=where)
+            raise EgoXDataError(
+                f"entry {position} ({json.dumps(column)}) is not a column name, an index below {size} or null",
+                file=file,
+                field=where,
+            )
     return np.asarray(out, dtype=np.int64)
+
+
+def _per_column(group: dict, key: str, default: float, count: int, file: str, where: str) -> np.ndarray:
+    """A group's ``scale`` or ``offset``: one finite number for every column, or a list with one per column."""
+    value = group.get(key, default)
+    values = value if isinstance(value, list) else [value] * count
+    if len(values) != count:
+        raise EgoXDataError(f"{len(values)} entries for {count} columns", file=file, field=where)
+    return np.array([check_number(v, file, f"{where}[{i}]") for i, v in enumerate(values)], dtype=np.float64)
 
 
 @dataclass
 class JointGroup:
-    """Source columns of one joint slot, the model joints they drive and the unit conversion."""
+    """Source columns of one joint slot, the model joints they drive and the unit conversion.
+
+    A state column of :data:`ABSENT` is a joint the source lacks: its slot dimension is stored masked and its
+    model joints are held at its ``offset``; an absent action column uses the state value."""
 
     state_columns: np.ndarray
     action_columns: np.ndarray | None
@@ -102,12 +138,18 @@ class JointGroup:
     scale: np.ndarray
     offset: np.ndarray
 
+    @property
+    def present(self) -> np.ndarray:
+        """Per column: whether the source has it."""
+        return self.state_columns != ABSENT
+
     def values(self, state: np.ndarray, action: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """``(state values, commanded values)`` in model units for one frame."""
-        current = state[self.state_columns] * self.scale + self.offset
+        current = np.where(self.present, state[np.maximum(self.state_columns, 0)] * self.scale, 0.0) + self.offset
         if action is None or self.action_columns is None:
             return current, current
-        return current, action[self.action_columns] * self.scale + self.offset
+        commanded = action[np.maximum(self.action_columns, 0)] * self.scale + self.offset
+        return current, np.where(self.action_columns != ABSENT, commanded, current)
 
 
 @dataclass
@@ -115,6 +157,7 @@ class RobotMapping:
     """A parsed, checked mapping file (see the module docstring)."""
 
     file: str
+    raw: dict
     spec: EmbodimentSpec
     camera: str
     state_key: str
@@ -123,47 +166,68 @@ class RobotMapping:
     task: str | None
     model: str | Path | None
     fu_frame: str | None
-    fu_forward: np.ndarray
+    fu_forward: np.ndarray | None  # None: the default of the frame's kind
     groups: dict[str, JointGroup] = field(default_factory=dict)
     ee: dict[str, dict] = field(default_factory=dict)
 
     @classmethod
     def load(cls, path: str | Path, embodiment: str, features: dict) -> RobotMapping:
+        """Parse and check a mapping file against the source's ``features`` (``meta/info.json``); every problem
+        raises an EgoXDataError naming the mapping file and the field."""
         path = Path(path)
         file = str(path)
+        check_regular_file(path, "mapping")
         try:
             raw = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise EgoXDataError(f"unreadable mapping: {err}", file=file) from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise EgoXDataError(f"unreadable mapping (not UTF-8 JSON): {err}", file=file) from None
+        if not isinstance(raw, dict):
+            raise EgoXDataError("a mapping is a JSON object {...}", file=file)
         unknown = sorted(set(raw) - _MAPPING_KEYS)
         if unknown:
             raise EgoXDataError(f"unknown keys {unknown}; known: {sorted(_MAPPING_KEYS)}", file=file)
         spec = get_embodiment(embodiment)
+        for key in ("camera", "state_key", "action_key", "model", "fu_frame", "task", "action_source"):
+            if raw.get(key) is not None and not isinstance(raw[key], str):
+                raise EgoXDataError(f"must be a string, got {raw[key]!r}", file=file, field=key)
+        cameras = sorted(key for key, ft in features.items() if ft.get("dtype") in ("video", "image"))
+        if raw.get("camera") not in cameras:
+            raise EgoXDataError(
+                f"{raw.get('camera')!r} is not a camera of the source dataset; its cameras are {cameras}",
+                file=file,
+                field="camera",
+            )
         state_key, action_key = raw.get("state_key", "observation.state"), raw.get("action_key", "action")
-        for key, name in ((state_key, "state_key"), (action_key, "action_key"), (raw.get("camera"), "camera")):
-            if key not in features:
-                raise EgoXDataError(f"{key!r} is not a feature of the source dataset", file=file, field=name)
-        if features[raw["camera"]]["dtype"] not in ("video", "image"):
-            raise EgoXDataError("the camera feature is not a video or image", file=file, field="camera")
+        for key, name in ((state_key, "state_key"), (action_key, "action_key")):
+            vectors = sorted(k for k, ft in features.items() if len(ft.get("shape", ())) == 1)
+            if key not in vectors:
+                raise EgoXDataError(
+                    f"{key!r} is not a vector feature of the source dataset; its vector features are {vectors}",
+                    file=file,
+                    field=name,
+                )
         action_source = raw.get("action_source", "action")
         if action_source not in ("action", "next_state"):
             raise EgoXDataError("must be 'action' or 'next_state'", file=file, field="action_source")
-        state_names, action_names = _flat_names(features[state_key]), _flat_names(features[action_key])
-        state_size, action_size = features[state_key]["shape"][0], features[action_key]["shape"][0]
-        model = raw.get("model")
-        fu_frame = raw.get("fu_frame")
-        default_forward = [0.0, 0.0, -1.0] if fu_frame and fu_frame.startswith("camera:") else [1.0, 0.0, 0.0]
+        fu_forward = raw.get("fu_forward")
+        if fu_forward is not None:
+            if not isinstance(fu_forward, list) or len(fu_forward) != 3:
+                raise EgoXDataError(f"must be 3 numbers, got {fu_forward!r}", file=file, field="fu_forward")
+            fu_forward = np.array([check_number(v, file, "fu_forward") for v in fu_forward])
+            if not np.linalg.norm(fu_forward) > 0:
+                raise EgoXDataError("the viewing axis is the zero vector", file=file, field="fu_forward")
         mapping = cls(
             file=file,
+            raw=raw,
             spec=spec,
             camera=raw["camera"],
             state_key=state_key,
             action_key=action_key,
             action_source=action_source,
-            task=raw.get("task"),
-            model=_model_source(model, path.parent),
-            fu_frame=fu_frame,
-            fu_forward=np.asarray(raw.get("fu_forward", default_forward), dtype=np.float64),
+            task=raw.get("task") or None,
+            model=_model_source(raw.get("model"), path.parent, file),
+            fu_frame=raw.get("fu_frame"),
+            fu_forward=fu_forward,
         )
         groups = (("robot_joints", spec.joint_names), ("ee_joints", spec.ee_joint_names), (BODY_JOINTS, None))
         for slot, expected in groups:
@@ -172,8 +236,13 @@ class RobotMapping:
                 if expected:
                     raise EgoXDataError(f"{spec.name} has {slot} {list(expected)}: map them", file=file, field=slot)
                 continue
+            if not isinstance(group, dict):
+                raise EgoXDataError("must be an object with 'columns'", file=file, field=slot)
             columns = group.get("columns", [])
-            if expected is None and (not columns or len(group.get("model_joints", [])) != len(columns)):
+            model_entries = group.get("model_joints", [])
+            if not isinstance(columns, list) or not isinstance(model_entries, list):
+                raise EgoXDataError("'columns' and 'model_joints' must be lists", file=file, field=slot)
+            if expected is None and (not columns or len(model_entries) != len(columns)):
                 raise EgoXDataError("columns and one model joint per column", file=file, field=slot)
             if expected is not None and len(columns) != len(expected):
                 raise EgoXDataError(
@@ -181,64 +250,86 @@ class RobotMapping:
                     file=file,
                     field=f"{slot}.columns",
                 )
+            state_columns = _resolve(columns, state_key, features, f"{slot}.columns", file)
             action_cols = group.get("action_columns", columns)
-            model_joints = [_model_joints(j, file, f"{slot}.model_joints") for j in group.get("model_joints", [])]
+            model_joints = [_model_joints(j, file, f"{slot}.model_joints[{i}]") for i, j in enumerate(model_entries)]
             if model_joints and len(model_joints) != len(columns):
                 raise EgoXDataError("one entry per column", file=file, field=f"{slot}.model_joints")
+            if expected is None and (state_columns == ABSENT).any():
+                raise EgoXDataError("body joints cannot be absent (null)", file=file, field=f"{slot}.columns")
+            if action_cols is not None and len(action_cols) != len(columns):
+                raise EgoXDataError(
+                    f"{len(action_cols)} entries for {len(columns)} columns", file=file, field=f"{slot}.action_columns"
+                )
             mapping.groups[slot] = JointGroup(
-                state_columns=_resolve(columns, state_names, state_size, f"{slot}.columns", file),
+                state_columns=state_columns,
                 action_columns=None
                 if action_cols is None
-                else _resolve(action_cols, action_names, action_size, f"{slot}.action_columns", file),
+                else _resolve(action_cols, action_key, features, f"{slot}.action_columns", file),
                 model_joints=model_joints or [[] for _ in columns],
-                scale=np.asarray(group.get("scale", np.ones(len(columns))), dtype=np.float64),
-                offset=np.asarray(group.get("offset", np.zeros(len(columns))), dtype=np.float64),
+                scale=_per_column(group, "scale", 1.0, len(columns), file, f"{slot}.scale"),
+                offset=_per_column(group, "offset", 0.0, len(columns), file, f"{slot}.offset"),
             )
+        ee = raw.get("ee", {})
+        if not isinstance(ee, dict):
+            raise EgoXDataError("must be an object {side: ...}", file=file, field="ee")
         for side in spec.sides:
-            entry = raw.get("ee", {}).get(side)
-            if entry is None:
+            entry = ee.get(side)
+            if not isinstance(entry, dict):
                 raise EgoXDataError(f"{spec.name} has a {side} end effector: map it", file=file, field=f"ee.{side}")
             if "frame" in entry:
                 if mapping.model is None:
                     raise EgoXDataError("an EE frame needs a 'model'", file=file, field=f"ee.{side}.frame")
                 keypoints = entry.get("keypoints")
-                if keypoints is not None and len(keypoints) != spec.num_keypoints:
+                if keypoints is not None and (not isinstance(keypoints, list) or len(keypoints) != spec.num_keypoints):
                     raise EgoXDataError(
-                        f"{len(keypoints)} keypoints, but {spec.name} has {list(spec.keypoint_names)}",
+                        f"{keypoints!r} is not a list of {spec.num_keypoints} frames: {list(spec.keypoint_names)}",
                         file=file,
                         field=f"ee.{side}.keypoints",
                     )
+                for name, value in (("frame", entry["frame"]), *(("keypoints", k) for k in keypoints or [])):
+                    if not isinstance(value, str):
+                        raise EgoXDataError(f"{value!r} is not a frame name", file=file, field=f"ee.{side}.{name}")
                 mapping.ee[side] = {"frame": entry["frame"], "keypoints": keypoints}
             else:
                 fmt = entry.get("format", "pose9")
                 if fmt not in POSE_FORMATS:
                     raise EgoXDataError(f"format must be one of {sorted(POSE_FORMATS)}", file=file, field=f"ee.{side}")
                 cols = entry.get("state_columns", [])
-                if len(cols) != POSE_FORMATS[fmt]:
+                if not isinstance(cols, list) or len(cols) != POSE_FORMATS[fmt]:
                     raise EgoXDataError(
-                        f"{len(cols)} columns for format {fmt}", file=file, field=f"ee.{side}.state_columns"
+                        f"{cols!r}: {POSE_FORMATS[fmt]} columns for format {fmt}",
+                        file=file,
+                        field=f"ee.{side}.state_columns",
                     )
                 acols = entry.get("action_columns")
-                mapping.ee[side] = {
-                    "format": fmt,
-                    "state": _resolve(cols, state_names, state_size, f"ee.{side}.state_columns", file),
-                    "action": None
-                    if acols is None
-                    else _resolve(acols, action_names, action_size, f"ee.{side}.action_columns", file),
-                }
+                state_cols = _resolve(cols, state_key, features, f"ee.{side}.state_columns", file)
+                action_cols = (
+                    None if acols is None else _resolve(acols, action_key, features, f"ee.{side}.action_columns", file)
+                )
+                for where, resolved in (
+                    (f"ee.{side}.state_columns", state_cols),
+                    (f"ee.{side}.action_columns", action_cols),
+                ):
+                    if resolved is not None and (len(resolved) != POSE_FORMATS[fmt] or (resolved == ABSENT).any()):
+                        raise EgoXDataError(
+                            f"{POSE_FORMATS[fmt]} columns, none null, for format {fmt}", file=file, field=where
+                        )
+                mapping.ee[side] = {"format": fmt, "state": state_cols, "action": action_cols}
         if mapping.fu_frame is not None and mapping.model is None:
             raise EgoXDataError("fu_frame needs a 'model'", file=file, field="fu_frame")
         return mapping
 
 
-def _model_joints(entry: str | list, file: str, where: str) -> list[tuple[str, float, float]]:
+def _model_joints(entry: object, file: str, where: str) -> list[tuple[str, float, float]]:
     """One column's model joints as (name, ratio, offset): a name, or a list of names and mimic laws."""
     out = []
-    for joint in [entry] if isinstance(entry, str) else entry:
+    for joint in [entry] if isinstance(entry, str) else entry if isinstance(entry, list) else [entry]:
         if isinstance(joint, str):
             out.append((joint, 1.0, 0.0))
-        elif isinstance(joint, dict) and isinstance(joint.get("joint"), str):
-            out.append((joint["joint"], float(joint.get("ratio", 1.0)), float(joint.get("offset", 0.0))))
+        elif isinstance(joint, dict) and isinstance(joint.get("joint"), str) and set(joint) <= _MIMIC_KEYS:
+            ratio = check_number(joint.get("ratio", 1.0), file, f"{where}.ratio")
+            out.append((joint["joint"], ratio, check_number(joint.get("offset", 0.0), file, f"{where}.offset")))
         else:
             raise EgoXDataError(
                 f"{joint!r} is not a joint name or a {{joint, ratio, offset}} law", file=file, field=where
@@ -246,11 +337,16 @@ def _model_joints(entry: str | list, file: str, where: str) -> list[tuple[str, f
     return out
 
 
-def _model_source(model: str | None, base: Path) -> str | Path | None:
+def _model_source(model: str | None, base: Path, file: str) -> str | Path | None:
     """A mapping's ``model``: a file relative to the mapping's directory, or ``egox:<embodiment>`` as is."""
     if not model:
         return None
-    return model if model.startswith(EGOX_MODEL_PREFIX) else base / model
+    if model.startswith(EGOX_MODEL_PREFIX):
+        return model
+    path = base / model
+    if not path.is_file():
+        raise EgoXDataError(f"model file {path} does not exist or is not a regular file", file=file, field="model")
+    return path
 
 
 def _direct_pose(values: np.ndarray, fmt: str) -> np.ndarray:
@@ -260,28 +356,42 @@ def _direct_pose(values: np.ndarray, fmt: str) -> np.ndarray:
 
 
 class _Kinematics:
-    """The mapping's forward kinematics: F_u, EE poses and keypoints in the world for one joint configuration."""
+    """The mapping's forward kinematics: F_u, EE poses and keypoints in the world for one joint configuration.
+    A joint or frame the model lacks raises an EgoXDataError naming the mapping file and the field."""
 
     def __init__(self, mapping: RobotMapping) -> None:
         self.mapping = mapping
-        self.fk = ForwardKinematics(mapping.model) if mapping.model else None
+        self.fk = self._resolve("model", lambda: ForwardKinematics(mapping.model)) if mapping.model else None
         # (group, column position, model qpos addresses, ratios, offsets)
         self.slots: list[tuple[str, int, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.fu_forward = mapping.fu_forward
         if self.fk is None:
             return
+        fk = self.fk
         for name, group in mapping.groups.items():
             for position, joints in enumerate(group.model_joints):
                 if joints:
                     names, ratios, offsets = zip(*joints, strict=True)
-                    self.slots.append(
-                        (name, position, self.fk.joint_addresses(list(names)), np.array(ratios), np.array(offsets))
-                    )
-        self.fu = self.fk.frame(mapping.fu_frame) if mapping.fu_frame else None
-        self.ee = {
-            side: (self.fk.frame(e["frame"]), [self.fk.frame(k) for k in e["keypoints"] or []])
-            for side, e in mapping.ee.items()
-            if "frame" in e
-        }
+                    addresses = self._resolve(f"{name}.model_joints[{position}]", lambda n=names: fk.joint_addresses(n))
+                    self.slots.append((name, position, addresses, np.array(ratios), np.array(offsets)))
+        self.fu = self._resolve("fu_frame", lambda: fk.frame(mapping.fu_frame)) if mapping.fu_frame else None
+        if self.fu_forward is None:
+            self.fu_forward = CAMERA_FORWARD if self.fu is not None and self.fu[0] == "camera" else FRAME_FORWARD
+        self.ee = {}
+        for side, entry in mapping.ee.items():
+            if "frame" in entry:
+                frame = self._resolve(f"ee.{side}.frame", lambda e=entry: fk.frame(e["frame"]))
+                keypoints = [
+                    self._resolve(f"ee.{side}.keypoints[{i}]", lambda k=k: fk.frame(k))
+                    for i, k in enumerate(entry["keypoints"] or [])
+                ]
+                self.ee[side] = (frame, keypoints)
+
+    def _resolve[T](self, field: str, lookup: Callable[[], T]) -> T:
+        try:
+            return lookup()
+        except ValueError as err:
+            raise EgoXDataError(str(err), file=self.mapping.file, field=field) from None
 
     def world(self, joints: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
         """``(world_from_fu, {side: (world_from_ee, world keypoints (K, 3))})`` for model-unit joint values."""
@@ -291,7 +401,7 @@ class _Kinematics:
             self.fk.set_joints(addresses, offsets + ratios * joints[name][position])
         world_from_fu = np.eye(4)
         if self.fu is not None:
-            world_from_fu = geometry.gravity_aligned_frame(self.fk.pose(self.fu), self.mapping.fu_forward, WORLD_UP)
+            world_from_fu = geometry.gravity_aligned_frame(self.fk.pose(self.fu), self.fu_forward, WORLD_UP)
         ee = {
             side: (self.fk.pose(frame), np.array([self.fk.pose(k)[:3, 3] for k in keypoints]).reshape(-1, 3))
             for side, (frame, keypoints) in self.ee.items()
@@ -345,23 +455,39 @@ def robot_frames(
     source: LeRobotSource, episode: int, mapping: RobotMapping, kin: _Kinematics, image_size: tuple[int, int]
 ) -> Iterator[dict]:
     """Yield the ``EgoXDatasetWriter.add_frame`` arguments of one source episode, resampled to ``layout.FPS``."""
-    file = f"{source.root} episode {episode}"
+    where = {"file": str(source.label), "episode": episode}
     keys = [mapping.state_key, mapping.action_key]
     if source.meta.features[mapping.camera]["dtype"] == "image":
         keys.append(mapping.camera)
+    else:
+        source.check_video_duration(episode, mapping.camera)
     rows = source.columns(episode, keys)
     state = np.stack(rows[mapping.state_key]).astype(np.float64)
     action = np.stack(rows[mapping.action_key]).astype(np.float64)
     for name, values in ((mapping.state_key, state), (mapping.action_key, action)):
         bad = ~np.isfinite(values).all(axis=1)
         if bad.any():
-            raise EgoXDataError("non-finite value", file=file, frame=int(np.flatnonzero(bad)[0]), field=name)
+            raise EgoXDataError("non-finite value", frame=int(np.flatnonzero(bad)[0]), field=name, **where)
+    task_indices = rows["task_index"].astype(np.int64)
+    if mapping.task is None and not set(task_indices.tolist()) <= set(source.tasks):
+        missing = sorted(set(task_indices.tolist()) - set(source.tasks))
+        raise EgoXDataError(f"task indices {missing} are not in meta/tasks", field="task_index", **where)
     idx = resample_indices(len(state), source.meta.fps)
     spec = mapping.spec
-    frames = [_frame_kinematics(mapping, kin, state[i], action[i]) for i in idx]
+    frames = []
+    for i in idx:
+        try:
+            frames.append(_frame_kinematics(mapping, kin, state[i], action[i]))
+        except ValueError as err:  # F_u undefined: the frame's viewing axis points along gravity
+            raise EgoXDataError(
+                f"{err}; check fu_frame and fu_forward in {mapping.file}", frame=int(i), field="fu_frame", **where
+            ) from None
     fu_from_world = [geometry.se3_inverse(f.world_from_fu) for f in frames]
     start = fu_from_world[0]
     action_slots = spec.slot_sizes(layout.ACTION_KEY)
+    state_valid = {
+        name: group.present for name, group in mapping.groups.items() if name != BODY_JOINTS and not group.present.all()
+    }
     last = len(idx) - 1
     for k, image in enumerate(source.frames(episode, mapping.camera, idx, image_size, rows)):
         now = frames[k]
@@ -374,12 +500,16 @@ def robot_frames(
             targets = {"body_pose": start @ nxt.world_from_fu, **_slots(spec, fu_from_world[k], nxt.ee)}
         else:
             targets = {}
+        action_values = {name: targets.get(name) for name in action_slots}
+        for values in (state_slots, action_values):
+            check_output_values(values, str(source.label), int(idx[k]), episode=episode)
         yield {
             "embodiment": spec.name,
             "image": image,
-            "task": mapping.task or source.tasks[int(rows["task_index"][idx[k]])],
+            "task": mapping.task or source.tasks[int(task_indices[idx[k]])],
             "state": state_slots,
-            "action": {name: targets.get(name) for name in action_slots},
+            "action": action_values,
+            "state_valid": state_valid,
         }
 
 
@@ -388,20 +518,114 @@ def v30_copy_path(work: Path) -> Path:
     return work.parent / f".{work.name}.source-v30"
 
 
-def _v30_root(src: Path, work: Path) -> Path:
-    """``src`` when it is a v3.0 dataset; for v2.x, a converted copy made with LeRobot's own converter."""
-    info = json.loads((src / "meta" / "info.json").read_text())
+def remove_v30_copies(work: Path) -> None:
+    """Remove the v3.0 copy of :func:`v30_copy_path` and the siblings LeRobot's converter makes next to it."""
+    copy = v30_copy_path(work)
+    for path in (copy, copy.parent / f"{copy.name}_old", copy.parent / f"{copy.name}_v30"):
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def _episode_of(path: Path) -> int:
+    """The episode index in a v2.1 file name ``episode_000123.<ext>``."""
+    prefix, _, number = path.stem.rpartition("_")
+    if prefix != "episode" or not number.isdigit():
+        raise EgoXDataError("a v2.1 file is named episode_<index>; rename or remove it", file=str(path))
+    return int(number)
+
+
+def _jsonl_episodes(path: Path) -> set[int]:
+    if not path.is_file():
+        raise EgoXDataError(
+            "missing; LeRobot's v2.1 -> v3.0 converter needs it (a v2.0 dataset is first converted to v2.1 by "
+            "LeRobot's convert_dataset_v20_to_v21)",
+            file=str(path),
+        )
+    out = set()
+    for line_number, line in enumerate(path.read_text().splitlines(), start=1):
+        try:
+            out.add(int(json.loads(line)["episode_index"]))
+        except (ValueError, KeyError, TypeError):
+            raise EgoXDataError(
+                f"line {line_number} has no integer episode_index", file=str(path), field="episode_index"
+            ) from None
+    return out
+
+
+def check_v21_layout(src: Path, info: dict) -> None:
+    """A v2.1 dataset's episodes must agree between ``meta/info.json``, ``meta/episodes.jsonl``,
+    ``meta/episodes_stats.jsonl``, the data files and every camera's videos (LeRobot's converter otherwise fails
+    with ``Number of episodes is not the same``, naming nothing); cheap, so it runs before the copy."""
+    listed = _jsonl_episodes(src / "meta" / "episodes.jsonl")
+    total = info.get("total_episodes")
+    if total != len(listed):
+        raise EgoXDataError(
+            f"says {total} episodes but meta/episodes.jsonl lists {len(listed)}; correct total_episodes",
+            file=str(src / INFO_FILE),
+            field="total_episodes",
+        )
+    found = {
+        "meta/episodes_stats.jsonl": (
+            src / "meta" / "episodes_stats.jsonl",
+            _jsonl_episodes(src / "meta" / "episodes_stats.jsonl"),
+        )
+    }
+    found["data"] = (src / "data", {_episode_of(p) for p in src.glob("data/*/*.parquet")})
+    for key, feature in info.get("features", {}).items():
+        if feature.get("dtype") == "video":
+            found[key] = (src / "videos", {_episode_of(p) for p in src.glob(f"videos/*/{key}/*.mp4")})
+    for name, (path, episodes) in found.items():
+        if episodes != listed:
+            missing, extra = sorted(listed - episodes), sorted(episodes - listed)
+            raise EgoXDataError(
+                f"has {len(episodes)} episodes but meta/episodes.jsonl lists {len(listed)} (missing {missing[:10]}, "
+                f"not listed {extra[:10]}); restore the files or remove those episodes from meta/*.jsonl",
+                file=str(path),
+                field=name,
+            )
+
+
+def _v30_root(src: Path, info: dict, work: Path) -> Path:
+    """``src`` when it is a v3.0 dataset; for v2.x, a converted copy made with LeRobot's own converter (removed
+    again if the conversion fails)."""
     if not str(info.get("codebase_version", "")).startswith("v2"):
         return src
     from lerobot.scripts.convert_dataset_v21_to_v30 import convert_dataset
 
+    check_v21_layout(src, info)
     copy = v30_copy_path(work)
-    if copy.exists():
-        shutil.rmtree(copy)
-    shutil.copytree(src, copy)
-    convert_dataset(repo_id=f"local/{src.name}", root=copy, push_to_hub=False)
+    remove_v30_copies(work)
+    try:
+        shutil.copytree(src, copy)
+        convert_dataset(repo_id=f"local/{src.name}", root=copy, push_to_hub=False)
+    except Exception as err:
+        remove_v30_copies(work)
+        raise EgoXDataError(f"LeRobot's v2.1 -> v3.0 conversion failed: {err}", file=str(src)) from err
+    except BaseException:
+        remove_v30_copies(work)
+        raise
     shutil.rmtree(copy.parent / f"{copy.name}_old", ignore_errors=True)
     return copy
+
+
+def _read_info(src: Path) -> dict:
+    """``meta/info.json`` of a LeRobotDataset root, checked for what is needed before any expensive work."""
+    path = src / INFO_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{src} is not a LeRobotDataset root (meta/info.json missing)")
+    for file in src.rglob("*"):  # a FIFO or device among the files would block a reader forever
+        if not file.is_dir() and not file.is_file():
+            check_regular_file(file)
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise EgoXDataError(f"unreadable (not UTF-8 JSON): {err}", file=str(path)) from None
+    if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
+        raise EgoXDataError("no features object", file=str(path), field="features")
+    for key, feature in info["features"].items():
+        if not isinstance(feature, dict) or not isinstance(feature.get("shape"), list) or not feature["shape"]:
+            raise EgoXDataError("a feature needs dtype and shape", file=str(path), field=f"features.{key}")
+    check_fps(info.get("fps"), str(path))
+    return info
 
 
 def source_episodes(
@@ -414,17 +638,18 @@ def source_episodes(
 ) -> tuple[list[SourceEpisode], dict]:
     """The episodes of a local LeRobotDataset as conversion inputs, and the settings to record.
 
-    A v2.x dataset is first converted by LeRobot's v2.1 -> v3.0 converter into :func:`v30_copy_path` of ``work``
-    (the output root; remove it when done); the source itself is never modified.
+    The cheap checks (the source's ``meta/info.json``, the mapping against its features, the model's joints and
+    frames) run first. A v2.x dataset is then converted by LeRobot's v2.1 -> v3.0 converter into
+    :func:`v30_copy_path` of ``work`` (the output root; :func:`remove_v30_copies` when done); the source itself is
+    never modified.
     """
     src = Path(src)
-    if not (src / "meta" / "info.json").exists():
-        raise FileNotFoundError(f"{src} is not a LeRobotDataset root (meta/info.json missing)")
-    root = _v30_root(src, Path(work) if work else src)
-    source = LeRobotSource(root, src_repo_id)
-    mapping = RobotMapping.load(mapping_path, embodiment, source.meta.features)
+    info = _read_info(src)
+    mapping = RobotMapping.load(mapping_path, embodiment, info["features"])
     kin = _Kinematics(mapping)
-    settings = {"embodiment": embodiment, "mapping": json.loads(Path(mapping_path).read_text())}
+    root = _v30_root(src, info, Path(work) if work else src)
+    source = LeRobotSource(root, src_repo_id, label=src)
+    settings = {"embodiment": embodiment, "mapping": mapping.raw}
     episodes = [
         SourceEpisode(name=f"episode_{ep:06d}", frames=partial(robot_frames, source, ep, mapping, kin, image_size))
         for ep in range(source.meta.total_episodes)

@@ -11,7 +11,10 @@ Every converter turns its input into a sequence of :class:`SourceEpisode` (a sta
 - handles bad input: an :class:`~lerobot_egox.errors.EgoXDataError` (file, frame, field) aborts the run, or with
   ``skip_bad=True`` drops that episode and is listed in the summary and in ``meta/egox.json``;
 - publishes atomically: the shards are merged (LeRobot's aggregation, :mod:`lerobot_egox.merging`) and renamed
-  onto ``root`` only when everything succeeded, so a failed run leaves nothing under ``root``.
+  onto ``root`` only when everything succeeded, so a failed run leaves nothing under ``root``, and the work
+  directory only when it holds finished shards to resume from;
+- checks ``root`` first (:func:`check_root`): a root under a file or in a read-only folder is refused before
+  any work.
 """
 
 from __future__ import annotations
@@ -20,8 +23,10 @@ import json
 import logging
 import os
 import shutil
+import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,6 +76,46 @@ class ConversionSummary:
 def work_dir(root: Path) -> Path:
     """The hidden directory next to ``root`` that holds an unfinished conversion."""
     return root.parent / f".{root.name}.convert"
+
+
+def check_root(root: str | Path, overwrite: bool) -> None:
+    """Refuse an output ``root`` that cannot be created: it exists (without ``overwrite``) or is a file, or its
+    nearest existing folder is a file or cannot be written to (probed by creating and removing a folder)."""
+    root = Path(root).absolute()
+    if root.exists() and not overwrite:
+        raise FileExistsError(f"{root} already exists; choose another --root or pass --overwrite")
+    if root.exists() and not root.is_dir():
+        raise EgoXDataError("is a file; choose another --root", file=str(root), field="--root")
+    folder = root.parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise EgoXDataError(
+            f"{folder} is a file, so {root} cannot be created; choose another --root", file=str(root), field="--root"
+        )
+    try:
+        Path(tempfile.mkdtemp(prefix=f".{root.name}.probe-", dir=folder)).rmdir()
+    except OSError as err:
+        raise EgoXDataError(
+            f"cannot write in {folder} ({err.strerror}); choose a writable --root", file=str(root), field="--root"
+        ) from None
+
+
+@contextmanager
+def output_location(root: str | Path, overwrite: bool) -> Iterator[Path]:
+    """:func:`check_root`, then on failure remove the folders above ``root`` that the run created (when empty)."""
+    root = Path(root).absolute()
+    check_root(root, overwrite)
+    created = [folder for folder in root.parents if not folder.exists()]
+    try:
+        yield root
+    except BaseException:
+        for folder in created:  # deepest first
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
 
 
 def _write_json(path: Path, content: dict) -> None:
@@ -154,8 +199,7 @@ def convert(
 ) -> ConversionSummary:
     """Convert ``episodes`` into the EgoX dataset ``root`` (see the module docstring for the guarantees)."""
     root = Path(root).absolute()
-    if root.exists() and not overwrite:
-        raise FileExistsError(f"{root} already exists; choose another --root or pass --overwrite")
+    check_root(root, overwrite)
     if shard_episodes < 1:
         raise ValueError(f"shard_episodes must be at least 1, got {shard_episodes}")
     repo_id = repo_id or f"local/{root.name}"
@@ -171,40 +215,47 @@ def convert(
     summary = ConversionSummary(root=root, resumed_episodes=sum(len(s["episodes"]) for s in manifest["shards"]))
     start = time.perf_counter()
     bar = tqdm(total=len(episodes), initial=len(episodes) - len(pending), unit="episode", disable=not progress)
-    for first in range(0, len(pending), shard_episodes):
-        shard_dir = f"shard-{manifest['next_shard']:05d}"
-        manifest["next_shard"] += 1
-        writer = EgoXDatasetWriter(work / shard_dir, repo_id, image_size=image_size, source=source, settings=settings)
-        written, skipped, frames = [], [], 0
-        try:
-            for episode in pending[first : first + shard_episodes]:
-                try:
-                    done_frames = frames + sum(s["frames"] for s in manifest["shards"])
-                    frames += _convert_episode(
-                        writer, episode, lambda n, base=done_frames: bar.set_postfix(frames=base + n)
-                    )
-                    written.append(episode.name)
-                except EgoXDataError as err:
-                    if not skip_bad:
-                        raise
-                    _log.warning("skipping %s: %s", episode.name, err)
-                    skipped.append({"episode": episode.name, "error": str(err)})
-                bar.update(1)
-                total = frames + sum(s["frames"] for s in manifest["shards"])
-                bar.set_postfix(frames=total, skipped=len(manifest["skipped"]) + len(skipped))
-            if written:
-                writer.finalize()
-            else:
+    try:
+        for first in range(0, len(pending), shard_episodes):
+            shard_dir = f"shard-{manifest['next_shard']:05d}"
+            manifest["next_shard"] += 1
+            writer = EgoXDatasetWriter(
+                work / shard_dir, repo_id, image_size=image_size, source=source, settings=settings
+            )
+            written, skipped, frames = [], [], 0
+            try:
+                for episode in pending[first : first + shard_episodes]:
+                    try:
+                        done_frames = frames + sum(s["frames"] for s in manifest["shards"])
+                        frames += _convert_episode(
+                            writer, episode, lambda n, base=done_frames: bar.set_postfix(frames=base + n)
+                        )
+                        written.append(episode.name)
+                    except EgoXDataError as err:
+                        if not skip_bad:
+                            raise
+                        _log.warning("skipping %s: %s", episode.name, err)
+                        skipped.append({"episode": episode.name, "error": str(err)})
+                    bar.update(1)
+                    total = frames + sum(s["frames"] for s in manifest["shards"])
+                    bar.set_postfix(frames=total, skipped=len(manifest["skipped"]) + len(skipped))
+                if written:
+                    writer.finalize()
+                else:
+                    writer.abort()
+            except BaseException:
                 writer.abort()
-        except BaseException:
-            writer.abort()
-            bar.close()
-            raise
-        if written:
-            manifest["shards"].append({"dir": shard_dir, "episodes": written, "frames": frames})
-        manifest["skipped"] += skipped
-        _write_json(work / MANIFEST, manifest)
-    bar.close()
+                raise
+            if written:
+                manifest["shards"].append({"dir": shard_dir, "episodes": written, "frames": frames})
+            manifest["skipped"] += skipped
+            _write_json(work / MANIFEST, manifest)
+    except BaseException:
+        if not manifest["shards"] and not manifest["skipped"]:  # nothing to resume from
+            shutil.rmtree(work, ignore_errors=True)
+        raise
+    finally:
+        bar.close()
     summary.skipped = list(manifest["skipped"])
     if not manifest["shards"]:
         shutil.rmtree(work)

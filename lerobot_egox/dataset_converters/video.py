@@ -13,6 +13,7 @@ from pathlib import Path
 import av
 import numpy as np
 
+from lerobot_egox.dataset_converters.source_checks import check_regular_file
 from lerobot_egox.errors import EgoXDataError
 
 VIDEO_FIELD = "video"
@@ -20,6 +21,8 @@ DECODER_THREADS = 2
 
 
 def _open(path: Path) -> av.container.InputContainer:
+    if path.exists():  # a FIFO would block the demuxer forever
+        check_regular_file(path, VIDEO_FIELD)
     try:
         container = av.open(str(path))
     except (av.FFmpegError, OSError) as err:

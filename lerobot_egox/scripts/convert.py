@@ -12,13 +12,34 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from lerobot_egox import layout
-from lerobot_egox.dataset_converters.run import DEFAULT_SHARD_EPISODES, SourceEpisode, convert
+from lerobot_egox.dataset_converters.run import DEFAULT_SHARD_EPISODES, SourceEpisode, convert, output_location
+from lerobot_egox.dataset_converters.source_checks import check_confidence_threshold
 from lerobot_egox.errors import EgoXDataError
+
+
+def _threshold(text: str) -> float:
+    try:
+        return check_confidence_threshold(float(text))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{err} ({text!r})") from None
+
+
+def _at_least(minimum: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer of at least {minimum}, got {text!r}")
+        return value
+
+    return parse
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,19 +48,31 @@ def _parser() -> argparse.ArgumentParser:
     common.add_argument("--src", type=Path, required=True, help="source file or directory")
     common.add_argument("--root", type=Path, required=True, help="output EgoX dataset directory (must not exist)")
     common.add_argument("--repo_id", default=None, help="dataset repo id (default local/<root name>)")
-    common.add_argument("--image_size", type=int, nargs=2, default=list(layout.DEFAULT_IMAGE_SIZE), metavar=("H", "W"))
+    common.add_argument(
+        "--image_size",
+        type=_at_least(layout.MIN_VIDEO_SIZE),
+        nargs=2,
+        default=list(layout.DEFAULT_IMAGE_SIZE),
+        metavar=("H", "W"),
+        help=f"output image size in pixels (at least {layout.MIN_VIDEO_SIZE})",
+    )
     common.add_argument(
         "--skip_bad", action="store_true", help="skip bad episodes (listed at the end) instead of failing"
     )
     common.add_argument("--resume", action="store_true", help="continue an interrupted run with the same settings")
     common.add_argument("--overwrite", action="store_true", help="replace an existing --root once conversion succeeds")
-    common.add_argument("--shard_episodes", type=int, default=DEFAULT_SHARD_EPISODES, help="episodes per resume shard")
+    common.add_argument(
+        "--shard_episodes", type=_at_least(1), default=DEFAULT_SHARD_EPISODES, help="episodes per resume shard"
+    )
     common.add_argument("--push_to_hub", action="store_true", help="publish with LeRobotDataset.push_to_hub")
     common.add_argument("--private", action="store_true", help="create a private hub repo")
     common.add_argument("--no_progress", action="store_true", help="no progress bar")
     human = argparse.ArgumentParser(add_help=False)
     human.add_argument(
-        "--confidence_threshold", type=float, default=0.5, help="tracking confidence below which data is masked"
+        "--confidence_threshold",
+        type=_threshold,
+        default=0.5,
+        help="tracking confidence in [0, 1] below which data is masked",
     )
     sub = parser.add_subparsers(dest="converter", required=True)
     egodex = sub.add_parser("egodex", parents=[common, human], help="EgoDex HDF5 + MP4 tree")
@@ -83,30 +116,33 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     image_size = (args.image_size[0], args.image_size[1])
     try:
-        episodes, source, settings = _episodes(args, image_size)
-        if not episodes:
-            raise EgoXDataError("no source episodes found", file=str(args.src))
-        summary = convert(
-            episodes,
-            args.root,
-            source=source,
-            settings=settings,
-            repo_id=args.repo_id,
-            image_size=image_size,
-            skip_bad=args.skip_bad,
-            resume=args.resume,
-            overwrite=args.overwrite,
-            shard_episodes=args.shard_episodes,
-            progress=not args.no_progress,
-        )
-    except (EgoXDataError, FileExistsError, FileNotFoundError, ValueError) as err:
+        with output_location(args.root, args.overwrite):
+            try:
+                episodes, source, settings = _episodes(args, image_size)
+                if not episodes:
+                    raise EgoXDataError("no source episodes found", file=str(args.src))
+                summary = convert(
+                    episodes,
+                    args.root,
+                    source=source,
+                    settings=settings,
+                    repo_id=args.repo_id,
+                    image_size=image_size,
+                    skip_bad=args.skip_bad,
+                    resume=args.resume,
+                    overwrite=args.overwrite,
+                    shard_episodes=args.shard_episodes,
+                    progress=not args.no_progress,
+                )
+            finally:
+                if args.converter == "lerobot":
+                    from lerobot_egox.dataset_converters.lerobot_robot import remove_v30_copies
+
+                    remove_v30_copies(args.root.absolute())
+    except (EgoXDataError, OSError, ValueError) as err:
         print(f"egox-convert: error: {err}", file=sys.stderr)
         return 1
     print(summary.describe())
-    if args.converter == "lerobot":
-        from lerobot_egox.dataset_converters.lerobot_robot import v30_copy_path
-
-        shutil.rmtree(v30_copy_path(args.root.absolute()), ignore_errors=True)
     if args.push_to_hub:
         from lerobot_egox.dataset_converters.hub import push_dataset
 

@@ -108,7 +108,7 @@ def test_next_state_actions_mask_the_last_frame(joint_space_dataset: Path, mappi
         ({"body_joints": {"columns": ["waist"]}}, "body_joints"),
         (
             {"robot_joints": {**MAPPING["robot_joints"], "model_joints": [[{"ratio": 2.0}]] * 6}},
-            "robot_joints.model_joints",
+            "robot_joints.model_joints[0]",
         ),
     ],
 )
