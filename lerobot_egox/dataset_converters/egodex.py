@@ -19,7 +19,12 @@ import numpy as np
 from lerobot_egox import layout
 from lerobot_egox.dataset_converters.hand_tracking import HandTrackingEpisode, human_frames
 from lerobot_egox.dataset_converters.run import SourceEpisode
-from lerobot_egox.dataset_converters.source_checks import check_array, check_confidence_threshold, check_regular_file
+from lerobot_egox.dataset_converters.source_checks import (
+    check_array,
+    check_confidence_threshold,
+    check_regular_file,
+    check_unit_interval,
+)
 from lerobot_egox.errors import EgoXDataError
 
 EGODEX_FPS = 30.0
@@ -93,7 +98,8 @@ def load_egodex(path: str | Path, camera_convention: str = "opencv", fps: float 
         def confidence(joint: str, n: int) -> np.ndarray:
             if not has_confidences:
                 return np.ones(n)
-            return check_array(read(f"confidences/{joint}"), f"confidences/{joint}", (n,), file)
+            name = f"confidences/{joint}"
+            return check_unit_interval(check_array(read(name), name, (n,), file), name, file)
 
         camera = transform("camera", None)
         n = len(camera)

@@ -47,6 +47,7 @@ from lerobot_egox.dataset_converters.source_checks import (
     check_output_values,
     check_regular_file,
     check_rigid,
+    check_unit_interval,
 )
 from lerobot_egox.dataset_converters.video import VIDEO_FIELD, iter_frames, video_info
 from lerobot_egox.errors import EgoXDataError
@@ -121,19 +122,6 @@ class HandTrackingEpisode:
             ):
                 check_array(value, name, shape, self.file)
             check_rigid(self.wrists[side], f"{side}_wrist_pose", self.file)
-            for name, confidence in (
-                (f"{side}_wrist_confidence", self.wrist_confidence[side]),
-                (f"{side}_fingertip_confidence", self.fingertip_confidence[side]),
-            ):
-                outside = ((confidence < 0) | (confidence > 1)).reshape(n, -1).any(axis=1)
-                if outside.any():
-                    frame = int(np.flatnonzero(outside)[0])
-                    raise EgoXDataError(
-                        f"confidence {confidence[frame].max():g} is outside [0, 1]; rescale the tracker's scores",
-                        file=self.file,
-                        frame=frame,
-                        field=name,
-                    )
         if self.intrinsics is not None:
             check_array(self.intrinsics, "intrinsics", (3, 3), self.file)
         check_array(self.world_up, "world_up", (3,), self.file)
@@ -295,7 +283,9 @@ def load_hand_tracking(path: str | Path) -> HandTrackingEpisode:
             confidence = np.ones(n) if values[2] is None else np.asarray(values[2])
             if confidence.shape == (n,):
                 confidence = np.repeat(confidence[:, None], len(KEYPOINTS_21), axis=1)
-            confidence = check_array(confidence, names[2], (n, len(KEYPOINTS_21)), file)
+            confidence = check_unit_interval(
+                check_array(confidence, names[2], (n, len(KEYPOINTS_21)), file), names[2], file
+            )
             wrist_conf[side] = confidence[:, 0]
             tip_conf[side] = confidence[:, FINGERTIP_INDICES]
         fps = fields.get("fps")

@@ -459,9 +459,9 @@ def robot_frames(
     keys = [mapping.state_key, mapping.action_key]
     if source.meta.features[mapping.camera]["dtype"] == "image":
         keys.append(mapping.camera)
-    else:
-        source.check_video_duration(episode, mapping.camera)
     rows = source.columns(episode, keys)
+    if source.meta.features[mapping.camera]["dtype"] == "video":
+        source.check_video_duration(episode, mapping.camera)
     state = np.stack(rows[mapping.state_key]).astype(np.float64)
     action = np.stack(rows[mapping.action_key]).astype(np.float64)
     for name, values in ((mapping.state_key, state), (mapping.action_key, action)):

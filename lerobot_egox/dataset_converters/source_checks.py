@@ -81,6 +81,22 @@ def check_array(value: Any, name: str, shape: tuple[int | None, ...], file: str)
     return array
 
 
+def check_unit_interval(array: np.ndarray, name: str, file: str) -> np.ndarray:
+    """``array`` (confidences, frame first) with every entry in [0, 1]; names the first bad frame."""
+    outside = ((array < 0) | (array > 1)).reshape(len(array), -1).any(axis=1)
+    if outside.any():
+        frame = int(np.flatnonzero(outside)[0])
+        values = np.ravel(array[frame])
+        value = values[(values < 0) | (values > 1)][0]
+        raise EgoXDataError(
+            f"confidence {value:g} is outside [0, 1]; rescale the tracker's confidences to [0, 1]",
+            file=file,
+            frame=frame,
+            field=name,
+        )
+    return array
+
+
 def check_rigid(transforms: np.ndarray, name: str, file: str) -> None:
     """``(N, 4, 4)`` transforms must be rigid (orthonormal rotation, last row 0 0 0 1); names the first bad frame."""
     rotation_error = np.asarray(geometry.rotation_error(transforms[:, :3, :3])).reshape(len(transforms))

@@ -15,6 +15,7 @@ import h5py
 import numpy as np
 
 from lerobot_egox import geometry
+from lerobot_egox.dataset_converters.hand_tracking import FINGERTIP_INDICES, KEYPOINTS_21
 
 SRC_FPS = 30
 NUM_FRAMES = 40
@@ -133,4 +134,32 @@ def write_egodex_episode(
         f.attrs["llm_description"] = description
         f.attrs["which_llm_description"] = 1
     write_mp4(path.with_suffix(".mp4"), num_frames if video_frames is None else video_frames)
+    return path
+
+
+# The generic format's default world is z up: rotate the y-up scene so world y becomes z.
+Y_UP_TO_Z_UP = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
+
+
+def generic_arrays(sides: tuple[str, ...] = ("left", "right")) -> dict[str, np.ndarray]:
+    """The known scene in the generic hand-tracking format (world z up; index-tip confidence 0.1 in frames 5-7)."""
+    data = scene()
+    arrays = {"camera_pose": Y_UP_TO_Z_UP @ data["camera"], "intrinsics": INTRINSICS, "fps": np.array(30.0)}
+    for side in sides:
+        wrist = Y_UP_TO_Z_UP @ data["wrists"][side]
+        keypoints = np.repeat(wrist[:, None, :3, 3], len(KEYPOINTS_21), axis=1) + 0.01  # non-tip joints: anywhere
+        tips = np.einsum("ij,nkj->nki", Y_UP_TO_Z_UP[:3, :3], data["tips"][side])
+        keypoints[:, FINGERTIP_INDICES] = tips
+        keypoints[:, 0] = wrist[:, :3, 3]
+        confidence = np.full((NUM_FRAMES, len(KEYPOINTS_21)), 0.8)
+        confidence[5:8, 8] = 0.1  # index tip of frames 5-7
+        arrays |= {f"{side}_wrist_pose": wrist, f"{side}_keypoints": keypoints, f"{side}_confidence": confidence}
+    return arrays
+
+
+def write_npz(path: Path, **overrides) -> Path:
+    """A generic-format ``.npz`` episode of the known scene (z up) and its MP4; ``None`` overrides drop a key."""
+    arrays = generic_arrays() | {"task": np.array("fold the towel")} | overrides
+    np.savez(path, **{k: v for k, v in arrays.items() if v is not None})
+    write_mp4(path.with_suffix(".mp4"), NUM_FRAMES)
     return path

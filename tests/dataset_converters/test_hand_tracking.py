@@ -7,11 +7,17 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from human_recordings import INTRINSICS, LEFT_OUT_OF_VIEW, NUM_FRAMES, TIPS_WRIST, scene, wrist_position_fu, write_mp4
+from human_recordings import (
+    LEFT_OUT_OF_VIEW,
+    NUM_FRAMES,
+    TIPS_WRIST,
+    generic_arrays,
+    wrist_position_fu,
+    write_mp4,
+    write_npz,
+)
 
 from lerobot_egox.dataset_converters.hand_tracking import (
-    FINGERTIP_INDICES,
-    KEYPOINTS_21,
     human_frames,
     load_hand_tracking,
     source_episodes,
@@ -20,31 +26,7 @@ from lerobot_egox.dataset_converters.run import convert
 from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.validation import validate_dataset
 
-# The generic format's default world is z up: rotate the y-up scene so world y becomes z.
-Y_UP_TO_Z_UP = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 SIZE = (32, 32)
-
-
-def generic_arrays(sides: tuple[str, ...] = ("left", "right")) -> dict[str, np.ndarray]:
-    data = scene()
-    arrays = {"camera_pose": Y_UP_TO_Z_UP @ data["camera"], "intrinsics": INTRINSICS, "fps": np.array(30.0)}
-    for side in sides:
-        wrist = Y_UP_TO_Z_UP @ data["wrists"][side]
-        keypoints = np.repeat(wrist[:, None, :3, 3], len(KEYPOINTS_21), axis=1) + 0.01  # non-tip joints: anywhere
-        tips = np.einsum("ij,nkj->nki", Y_UP_TO_Z_UP[:3, :3], data["tips"][side])
-        keypoints[:, FINGERTIP_INDICES] = tips
-        keypoints[:, 0] = wrist[:, :3, 3]
-        confidence = np.full((NUM_FRAMES, len(KEYPOINTS_21)), 0.8)
-        confidence[5:8, 8] = 0.1  # index tip of frames 5-7
-        arrays |= {f"{side}_wrist_pose": wrist, f"{side}_keypoints": keypoints, f"{side}_confidence": confidence}
-    return arrays
-
-
-def write_npz(path: Path, **overrides) -> Path:
-    arrays = generic_arrays() | {"task": np.array("fold the towel")} | overrides
-    np.savez(path, **{k: v for k, v in arrays.items() if v is not None})
-    write_mp4(path.with_suffix(".mp4"), NUM_FRAMES)
-    return path
 
 
 def test_npz_episode_gives_known_values(tmp_path: Path):
