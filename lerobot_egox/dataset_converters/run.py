@@ -79,8 +79,8 @@ def work_dir(root: Path) -> Path:
 
 
 def check_root(root: str | Path, overwrite: bool) -> None:
-    """Refuse an output ``root`` that cannot be created: it exists (without ``overwrite``) or is a file, or its
-    nearest existing folder is a file or cannot be written to (probed by creating and removing a folder)."""
+    """Refuse an output ``root`` that cannot be created: it exists (without ``overwrite``) or is a file, or no
+    folder can be made in its nearest existing ancestor (a file, or read-only: probed by making and removing one)."""
     root = Path(root).absolute()
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} already exists; choose another --root or pass --overwrite")
@@ -89,15 +89,13 @@ def check_root(root: str | Path, overwrite: bool) -> None:
     folder = root.parent
     while not folder.exists():
         folder = folder.parent
-    if not folder.is_dir():
-        raise EgoXDataError(
-            f"{folder} is a file, so {root} cannot be created; choose another --root", file=str(root), field="--root"
-        )
     try:
         Path(tempfile.mkdtemp(prefix=f".{root.name}.probe-", dir=folder)).rmdir()
     except OSError as err:
         raise EgoXDataError(
-            f"cannot write in {folder} ({err.strerror}); choose a writable --root", file=str(root), field="--root"
+            f"cannot create a folder in {folder} ({err.strerror}); choose a writable --root",
+            file=str(root),
+            field="--root",
         ) from None
 
 

@@ -7,11 +7,11 @@ thing in it; the run must exit 1 (argparse: 2) with the file and ``field <name>`
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
-import threading
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -26,7 +26,7 @@ from robot_recordings import ARM_XML, MAPPING, write_joint_space_dataset, write_
 from lerobot_egox.scripts.convert import main
 
 SIZE = ["32", "32"]
-FIFO_RELEASE_S = 20.0  # a reader still blocked on a FIFO after this long is released (the test then fails)
+FIFO_RELEASE_S = 10.0  # a reader still blocked on a FIFO after this long is released (the test then fails)
 
 
 @pytest.fixture(scope="module")
@@ -38,29 +38,33 @@ def listing(root: Path) -> set[str]:
     return {str(p.relative_to(root)) for p in root.rglob("*")}
 
 
+# Opens a FIFO for writing (releasing a reader blocked on it with EOF) every 0.1 s once the delay has passed.
+_RELEASE_SCRIPT = """
+import os, sys, time
+time.sleep(float(sys.argv[1]))
+while True:
+    try:
+        os.close(os.open(sys.argv[2], os.O_WRONLY | os.O_NONBLOCK))
+    except OSError:
+        pass
+    time.sleep(0.1)
+"""
+
+
 @pytest.fixture
 def release_fifos() -> Iterator[Callable[[Path], None]]:
-    """Register FIFOs to be opened for writing (releasing a blocked reader with EOF) if a reader still waits on
-    them after :data:`FIFO_RELEASE_S`, so that a missing check fails the test instead of hanging it."""
-    stop, threads = threading.Event(), []
-
-    def watch(path: Path) -> None:
-        if stop.wait(FIFO_RELEASE_S):
-            return
-        while not stop.is_set():
-            with contextlib.suppress(OSError):  # no reader yet (ENXIO)
-                os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
-            stop.wait(0.1)
+    """Register FIFOs that a separate process releases if a reader still waits on them after
+    :data:`FIFO_RELEASE_S` (a reader blocked in C code may hold the GIL, so no thread could), so that a missing
+    check fails the test instead of hanging it."""
+    processes: list[subprocess.Popen] = []
 
     def register(path: Path) -> None:
-        thread = threading.Thread(target=watch, args=(path,), daemon=True)
-        thread.start()
-        threads.append(thread)
+        processes.append(subprocess.Popen([sys.executable, "-c", _RELEASE_SCRIPT, str(FIFO_RELEASE_S), str(path)]))
 
     yield register
-    stop.set()
-    for thread in threads:
-        thread.join()
+    for process in processes:
+        process.kill()
+        process.wait()
 
 
 def run_refused(tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str], exit_code: int = 1) -> str:
@@ -283,12 +287,12 @@ def test_mapping_that_is_a_fifo_does_not_hang(tmp_path: Path, capsys, robot_sour
 
 def test_fifo_among_the_source_files_does_not_hang(tmp_path: Path, capsys, robot_source: Path, release_fifos):
     argv, src, _ = _robot(tmp_path, robot_source)
-    video = next((src / "videos").rglob("*.mp4"))
-    video.unlink()
-    os.mkfifo(video)
-    release_fifos(video)
+    stats = src / "meta" / "stats.json"  # read by LeRobot's metadata loader
+    stats.unlink()
+    os.mkfifo(stats)
+    release_fifos(stats)
     err = run_refused(tmp_path, capsys, argv)
-    assert f"file {video}" in err and "FIFO" in err
+    assert f"file {stats}" in err and "FIFO" in err
 
 
 def _edit_info(src: Path, **changes) -> None:
