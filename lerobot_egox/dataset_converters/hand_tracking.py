@@ -28,7 +28,6 @@ A side whose three keys are all absent is treated as never tracked.
 from __future__ import annotations
 
 import zipfile
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import partial
@@ -242,8 +241,10 @@ class _Fields:
             if name in self._h5:
                 return self._h5[name][()]
             return self._h5.attrs.get(name)
-        except (OSError, ValueError, EOFError, TypeError, KeyError, zipfile.BadZipFile, zlib.error) as err:
-            raise EgoXDataError(f"unreadable entry (corrupt file?): {err}", file=str(self.path), field=name) from None
+        except Exception as err:  # numpy and h5py raise many kinds on corrupt bytes (even tokenize errors)
+            raise EgoXDataError(
+                f"unreadable entry (corrupt file?): {type(err).__name__}: {err}", file=str(self.path), field=name
+            ) from None
 
     def text(self, name: str) -> str | None:
         value = self.get(name)

@@ -183,3 +183,67 @@ def test_ee_space_columns_map_directly(joint_space_dataset: Path, tmp_path: Path
         )
         np.testing.assert_allclose(frame["action"]["right_ee_pose"][:3, 3], a[:3], atol=1e-6)
         assert frame["state"]["right_ee_keypoints"] is None  # no keypoints without a model
+
+
+def _first_episode_frames(src: Path, mapping: dict, mapping_file: Path) -> list[dict]:
+    from lerobot_egox.dataset_converters.lerobot_robot import source_episodes
+
+    mapping_file.write_text(json.dumps(mapping))
+    episodes, _ = source_episodes(src, "z1", mapping_file, (32, 32))
+    return list(episodes[0].frames())
+
+
+def test_nested_feature_names_resolve_like_flat_ones(joint_space_dataset: Path, mapping_file: Path, tmp_path: Path):
+    """v2.1 datasets in the wild give ``names`` as ``[[...]]``; the mapping's column names still resolve."""
+    import shutil
+
+    src = tmp_path / "nested"
+    shutil.copytree(joint_space_dataset, src)
+    info = json.loads((src / "meta" / "info.json").read_text())
+    for key in ("observation.state", "action"):
+        info["features"][key]["names"] = [SOURCE_NAMES]
+    (src / "meta" / "info.json").write_text(json.dumps(info))
+    nested = _first_episode_frames(src, MAPPING, mapping_file)
+    flat = _first_episode_frames(joint_space_dataset, MAPPING, mapping_file)
+    for a, b in zip(nested, flat, strict=True):
+        np.testing.assert_allclose(a["state"]["right_ee_pose"], b["state"]["right_ee_pose"])
+        np.testing.assert_allclose(a["state"]["robot_joints"], b["state"]["robot_joints"])
+
+
+def test_bare_camera_frame_gets_the_camera_viewing_axis(joint_space_dataset: Path, mapping_file: Path):
+    """``"fu_frame": "head"`` resolves to the camera ``head`` and so looks along the camera's -z, as ``camera:head``."""
+    bare = _first_episode_frames(joint_space_dataset, {**MAPPING, "fu_frame": "head"}, mapping_file)
+    prefixed = _first_episode_frames(joint_space_dataset, MAPPING, mapping_file)
+    for a, b in zip(bare, prefixed, strict=True):
+        np.testing.assert_allclose(a["state"]["right_ee_pose"], b["state"]["right_ee_pose"], atol=1e-12)
+
+
+def test_absent_joint_is_stored_masked_and_held_at_its_offset(
+    joint_space_dataset: Path, mapping_file: Path, tmp_path: Path
+):
+    """``null`` in ``columns``: the source lacks the waist; its slot is masked and the model holds it at 0.3 rad."""
+    from lerobot_egox.dataset_converters.lerobot_robot import source_episodes
+
+    joints = {**MAPPING["robot_joints"], "columns": [None, *SOURCE_NAMES[1:6]], "offset": [0.3, 0, 0, 0, 0, 0]}
+    mapping_file.write_text(json.dumps({**MAPPING, "robot_joints": joints}))
+    episodes, settings = source_episodes(joint_space_dataset, "z1", mapping_file, (32, 32))
+    convert(episodes[:1], tmp_path / "out", source="t", settings=settings, image_size=(32, 32), progress=False)
+    data = _read(tmp_path / "out")
+    joints_slot = layout.STATE.offsets["robot_joints"]
+    mask, values = data[layout.STATE_MASK_KEY][:, joints_slot], data[layout.STATE_KEY][:, joints_slot]
+    assert (mask[:, 0] == 0).all() and (values[:, 0] == 0).all() and mask[:, 1:6].all()
+    source_state, _ = joint_trajectory(0, 40)
+    for k, pose in enumerate(layout.STATE.split(data[layout.STATE_KEY])["right_ee_pose"]):
+        q = np.concatenate([[0.3], source_state[2 * k, 1:6].astype(np.float64)])
+        expected = hand_fk(q)
+        expected[:3, 3] -= CAMERA_POS
+        np.testing.assert_allclose(pose, geometry.pose9_from_transform(expected), atol=2e-5)
+
+
+def test_normalised_values_map_to_model_units_by_scale_and_offset(joint_space_dataset: Path, mapping_file: Path):
+    """A 0..1 value with open = 1 maps to a joint closing over 1.7 rad by scale -1.7, offset 1.7 (docs example)."""
+    joints = {**MAPPING["robot_joints"], "scale": [-1.7, 1, 1, 1, 1, 1], "offset": [1.7, 0, 0, 0, 0, 0]}
+    frames = _first_episode_frames(joint_space_dataset, {**MAPPING, "robot_joints": joints}, mapping_file)
+    source_state, _ = joint_trajectory(0, 40)
+    stored = np.array([f["state"]["robot_joints"][0] for f in frames])
+    np.testing.assert_allclose(stored, 1.7 - 1.7 * source_state[::2, 0].astype(np.float64))
