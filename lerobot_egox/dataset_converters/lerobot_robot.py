@@ -16,10 +16,12 @@ mapping file says which columns are what and how to get end-effector poses (all 
       "state_key": "observation.state", "action_key": "action", "task": null
     }
 
-``columns`` are names from the feature's ``names`` or integer indices, in the order of the embodiment's registry
-joint names; ``action_columns`` (default: the same names or indices in ``action``; ``null``: not commanded, the
-state value is used) picks the commanded values. Values are stored and fed to the model as ``value * scale +
-offset`` (defaults 1 and 0); a column can drive several model joints (mimic fingers) or none (``[]``); a
+``columns`` are names from the feature's ``names`` (a list, a nested list or ``{"motors": [...]}``) or integer
+indices, in the order of the embodiment's registry joint names, or ``null`` for a joint the source lacks (stored
+masked, its model joints held at its ``offset``); ``action_columns`` (default: the same names or indices in
+``action``; ``null``: not commanded, the state value is used) picks the commanded values. Values are stored and
+fed to the model as ``value * scale + offset`` (defaults 1 and 0); a column can drive several model joints (mimic
+fingers) or none (``[]``); a
 mimic joint with its own law is ``{"joint": name, "ratio": r, "offset": o}`` (model value ``o + r * value``).
 ``body_joints`` (any number of columns, same form) drive model joints that are not EgoX joints, such as a mobile
 base's or a trunk's odometry modelled as joints: they only move the forward kinematics (F_u, so the body pose,
