@@ -15,8 +15,8 @@ def resample_indices(num_frames: int, source_fps: float, target_fps: float = lay
     """Source frame indices of the EgoX frames covering ``num_frames`` source frames recorded at ``source_fps``."""
     if num_frames <= 0:
         raise ValueError(f"num_frames must be positive, got {num_frames}")
-    if source_fps <= 0 or target_fps <= 0:
-        raise ValueError(f"frame rates must be positive, got source {source_fps} and target {target_fps}")
+    if not (np.isfinite(source_fps) and np.isfinite(target_fps) and source_fps > 0 and target_fps > 0):
+        raise ValueError(f"frame rates must be positive and finite, got source {source_fps} and target {target_fps}")
     duration = (num_frames - 1) / source_fps
     count = int(np.floor(duration * target_fps + 1e-9)) + 1
     times = np.arange(count) / target_fps

@@ -27,3 +27,9 @@ def test_invalid_arguments_raise():
         resample_indices(0, 30)
     with pytest.raises(ValueError):
         resample_indices(10, 0)
+
+
+@pytest.mark.parametrize("fps", [float("nan"), float("inf")])
+def test_non_finite_frame_rates_raise(fps: float):
+    with pytest.raises(ValueError, match="frame rates must be positive"):
+        resample_indices(10, fps)
