@@ -231,7 +231,8 @@ class _Fields:
                 import h5py
 
                 self._npz, self._h5 = None, h5py.File(path, "r")
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        # zipfile raises NotImplementedError for a corrupt header that names an unknown zip version.
+        except (OSError, ValueError, EOFError, NotImplementedError, zipfile.BadZipFile) as err:
             raise EgoXDataError(f"unreadable (corrupt or not {path.suffix}): {err}", file=str(path)) from None
 
     def get(self, name: str) -> Any:
