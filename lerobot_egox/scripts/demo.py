@@ -13,18 +13,11 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
+from lerobot_egox.commands import lerobot_eval_command, lerobot_train_command, run_command
 from lerobot_egox.scripts import collect, validate, viz
-
-BIN = Path(sys.executable).parent
-
-
-def _run(cmd: list[str]) -> None:
-    print("\n$ " + " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,39 +55,14 @@ def main(argv: list[str] | None = None) -> int:
     train_dir = root / "train" / f"mxt_plus_{name}"
     if not train_dir.exists():
         print(f"[3/4] training MXT+ for {args.steps} steps with lerobot-train", flush=True)
-        _run(
-            [
-                str(BIN / "lerobot-train"),
-                f"--dataset.repo_id=local/{name}",
-                f"--dataset.root={data}",
-                "--policy.type=mxt_plus",
-                "--policy.push_to_hub=false",
-                "--policy.device=cpu",
-                f"--steps={args.steps}",
-                "--batch_size=16",
-                "--num_workers=1",
-                f"--save_freq={args.steps}",
-                "--log_freq=50",
-                "--wandb.enable=false",
-                f"--output_dir={train_dir}",
-            ]
+        run_command(
+            lerobot_train_command(data, train_dir, ["--policy.type=mxt_plus"], args.steps, batch_size=16, num_workers=1)
         )
     eval_dir = root / "eval" / f"mxt_plus_{name}"
     print("[4/4] evaluating with lerobot-eval", flush=True)
     shutil.rmtree(eval_dir, ignore_errors=True)  # lerobot-eval refuses an existing output dir
-    _run(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={train_dir / 'checkpoints' / 'last' / 'pretrained_model'}",
-            "--policy.device=cpu",
-            "--env.type=egox",
-            f"--env.embodiment={args.embodiment}",
-            f"--env.task={args.task}",
-            f"--eval.n_episodes={args.eval_episodes}",
-            "--eval.batch_size=1",
-            f"--output_dir={eval_dir}",
-        ]
-    )
+    policy_path = train_dir / "checkpoints" / "last" / "pretrained_model"
+    run_command(lerobot_eval_command(policy_path, eval_dir, args.embodiment, args.task, n_episodes=args.eval_episodes))
     overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
     print(
         f"\nEgoX demo done: data {data}, rerun recording {root / f'{name}_episode0.rrd'}, "

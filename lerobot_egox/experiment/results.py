@@ -1,0 +1,126 @@
+"""Results of a run: one row per evaluated (target, variant, method) from lerobot-eval's ``eval_info.json``.
+
+Success rate with a 95% Wilson interval; task score as the mean episode return (the EgoX env's reward is the
+increase of the task score, so LeRobot's per-episode ``sum_reward`` is the episode's final score) with a 95%
+Student-t interval; one rollout video per cell copied next to the tables.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+
+from scipy import stats
+
+from lerobot_egox.experiment.plans import EVAL_SEED, METHODS
+from lerobot_egox.experiment.runner import DONE, stage_status
+from lerobot_egox.experiment.stages import Stage
+
+CONFIDENCE = 0.95
+VIDEOS_DIR = "videos"
+
+
+def wilson_interval(successes: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Wilson score interval of a success rate (scipy's ``binomtest``)."""
+    interval = stats.binomtest(successes, n).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(interval.low), float(interval.high)
+
+
+def mean_interval(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple[float, float] | None:
+    """Student-t interval of a mean; ``None`` for fewer than two values."""
+    if len(values) < 2:
+        return None
+    mean, sem = sum(values) / len(values), stats.sem(values)
+    if sem == 0:
+        return mean, mean
+    low, high = stats.t.interval(confidence, len(values) - 1, loc=mean, scale=sem)
+    return float(low), float(high)
+
+
+def episode_metrics(eval_info: Path) -> tuple[list[bool], list[float], list[str]]:
+    """Per-episode successes, scores and video paths of a lerobot-eval output, with a clear error if unusable."""
+    info = json.loads(eval_info.read_text())
+    successes, scores, videos = [], [], []
+    for task in info.get("per_task", []):
+        metrics = task["metrics"]
+        successes += [bool(s) for s in metrics["successes"]]
+        scores += [float(s) for s in metrics["sum_rewards"]]
+        videos += metrics.get("video_paths", [])
+    if not successes:
+        raise ValueError(f"{eval_info}: no evaluated episode under per_task[*].metrics; re-run that eval stage")
+    for episode, score in enumerate(scores):
+        if not math.isfinite(score):
+            raise ValueError(f"{eval_info}: episode {episode}, field sum_rewards: score {score} is not finite")
+    return successes, scores, videos
+
+
+def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
+    """The results row of a done eval stage; its rollout video is copied to ``<root>/videos``."""
+    successes, scores, videos = episode_metrics(root / stage.output / "eval_info.json")
+    n = len(successes)
+    policy = stages[stage.inputs[0]]
+    info = stage.info
+    row = {
+        "embodiment": info["embodiment"],
+        "task": info["task"],
+        "variant": info["variant"],
+        "method": info["method"],
+        "success_rate": sum(successes) / n,
+        "ci95": list(wilson_interval(sum(successes), n)),
+        "score": sum(scores) / n,
+        "score_ci95": mean_interval(scores),
+        "n_episodes": n,
+        "seed": EVAL_SEED,
+        "episode_seeds": [EVAL_SEED + i for i in range(n)],
+        "checkpoint": policy.checkpoint,
+        "training_steps": policy.info["steps"],
+        "video": None,
+    }
+    if videos:
+        source = Path(videos[0]) if Path(videos[0]).is_absolute() else root / videos[0]
+        if source.is_file():
+            target = Path(VIDEOS_DIR) / f"{info['embodiment']}_{info['task']}_{info['variant']}_{info['method']}.mp4"
+            (root / VIDEOS_DIR).mkdir(exist_ok=True)
+            shutil.copyfile(source, root / target)
+            row["video"] = target.as_posix()
+    return row
+
+
+def collect_rows(stages: Sequence[Stage], root: Path) -> list[dict]:
+    """Rows of every done eval stage, in the order of the plan."""
+    by_name = {stage.name: stage for stage in stages}
+    return [
+        result_row(stage, by_name, root)
+        for stage in stages
+        if stage.kind == "eval" and stage_status(stage, root) == DONE
+    ]
+
+
+def _percent(value: float) -> str:
+    return f"{100 * value:.0f}"
+
+
+def markdown_table(rows: Sequence[dict]) -> str:
+    """One line per (target, variant, method): success rate with its Wilson interval, score, episodes."""
+    lines = [
+        "| embodiment | task | variant | method | success % (95% Wilson) | score | episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    order = {method: i for i, method in enumerate(METHODS)}
+    for row in sorted(rows, key=lambda r: (r["embodiment"], r["task"], r["variant"], order[r["method"]])):
+        low, high = row["ci95"]
+        lines.append(
+            f"| {row['embodiment']} | {row['task']} | {row['variant']} | {row['method']} | "
+            f"{_percent(row['success_rate'])} ({_percent(low)}-{_percent(high)}) | {row['score']:.3f} | "
+            f"{row['n_episodes']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_results(rows: Sequence[dict], root: Path, header: str) -> None:
+    """``results.json`` (the rows) and ``results.md`` (``header`` then the table)."""
+    (root / "results.json").write_text(json.dumps(list(rows), indent=2) + "\n")
+    (root / "results.md").write_text(header.rstrip() + "\n\n" + markdown_table(rows))

@@ -1,0 +1,127 @@
+"""Running stages in a run folder: skip the done ones, resume interrupted trainings, show progress with an ETA.
+
+A stage is done when ``<stage folder>/stage.json`` holds its key; that record is written only after the command
+succeeded. A train stage with a checkpoint continues with LeRobot's ``--resume=true``; any other unfinished stage
+starts again from an empty folder (``egox-merge`` and ``lerobot-eval`` refuse an existing output).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+
+from tqdm import tqdm
+
+from lerobot_egox.commands import CommandError, lerobot_resume_command, run_command
+from lerobot_egox.experiment.stages import CHECKPOINT, Stage
+
+RECORD_NAME = "stage.json"
+LOG_NAME = "log.txt"
+DONE, RESUMABLE, PENDING = "done", "resumable", "pending"
+
+
+def stage_status(stage: Stage, root: Path) -> str:
+    """``done`` (recorded with this key), ``resumable`` (a train stage with a checkpoint) or ``pending``."""
+    record = root / stage.directory / RECORD_NAME
+    if record.is_file() and json.loads(record.read_text()).get("key") == stage.key:
+        return DONE
+    if stage.kind == "train" and (root / stage.output / CHECKPOINT / "train_config.json").is_file():
+        return RESUMABLE
+    return PENDING
+
+
+def stage_command(stage: Stage, root: Path) -> list[str]:
+    """The command that brings ``stage`` to done from its current state."""
+    if stage_status(stage, root) == RESUMABLE:
+        return lerobot_resume_command(stage.output)
+    return list(stage.command)
+
+
+def format_duration(seconds: float) -> str:
+    hours, rest = divmod(round(seconds), 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
+
+
+def describe(stages: Sequence[Stage], root: Path) -> str:
+    """The dry run: every stage with its status, estimated time and command, and the total still to run."""
+    lines, pending = [], 0.0
+    for stage in stages:
+        status = stage_status(stage, root)
+        if status != DONE:
+            pending += stage.estimate_s
+        lines.append(f"{status:9s} {format_duration(stage.estimate_s):>7s}  {stage.name}  [{stage.directory}]")
+        command = stage_command(stage, root)
+        lines.append("          $ " + " ".join([Path(command[0]).name, *command[1:]]))
+    done = sum(stage_status(s, root) == DONE for s in stages)
+    lines.append(
+        f"{len(stages)} stages, {done} done; estimated time for the rest on this machine: {format_duration(pending)}"
+    )
+    return "\n".join(lines)
+
+
+def run_stage(stage: Stage, root: Path) -> float:
+    """Run one stage to done in ``root``; returns its wall time in seconds."""
+    folder = root / stage.directory
+    command = stage_command(stage, root)
+    if stage_status(stage, root) == PENDING:
+        shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True, exist_ok=True)
+    start = time.monotonic()
+    try:
+        run_command(command, log=folder / LOG_NAME, cwd=root)
+    except CommandError as error:
+        raise CommandError(f"stage {stage.name} failed ({folder}): {error}") from error
+    seconds = time.monotonic() - start
+    record = {
+        "name": stage.name,
+        "key": stage.key,
+        "command": [Path(stage.command[0]).name, *stage.command[1:]],
+        "inputs": list(stage.inputs),
+        "seconds": round(seconds, 1),
+        "estimate_s": round(stage.estimate_s, 1),
+        "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+    partial = folder / (RECORD_NAME + ".partial")
+    partial.write_text(json.dumps(record, indent=2))
+    partial.replace(folder / RECORD_NAME)
+    return seconds
+
+
+def run_stages(
+    stages: Sequence[Stage], root: Path, *, max_hours: float | None = None, progress: bool = True
+) -> list[Stage]:
+    """Run every stage not yet done, in order; returns the stages it ran.
+
+    With ``max_hours`` a stage is started only if its estimate still fits in the budget; the run then stops and a
+    later call goes on from there. The progress bar counts estimated seconds, so its ETA follows the real pace.
+    """
+    todo = [stage for stage in stages if stage_status(stage, root) != DONE]
+    budget_s = None if max_hours is None else max_hours * 3600.0
+    bar = tqdm(
+        total=round(sum(stage.estimate_s for stage in todo)),
+        unit="s",
+        desc="egox-experiment",
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix} [{elapsed}<{remaining}]",
+        disable=not progress,
+    )
+    ran: list[Stage] = []
+    start = time.monotonic()
+    for index, stage in enumerate(todo):
+        elapsed = time.monotonic() - start
+        if budget_s is not None and elapsed + stage.estimate_s > budget_s:
+            bar.write(
+                f"stopping within --max-hours {max_hours}: {len(todo) - index} stages left "
+                f"(about {format_duration(sum(s.estimate_s for s in todo[index:]))}); run the same command again"
+            )
+            break
+        bar.set_postfix_str(f"{index + 1}/{len(todo)} {stage.name}")
+        seconds = run_stage(stage, root)
+        bar.update(round(stage.estimate_s))
+        bar.write(f"done {stage.name} in {format_duration(seconds)} (estimated {format_duration(stage.estimate_s)})")
+        ran.append(stage)
+    bar.close()
+    return ran

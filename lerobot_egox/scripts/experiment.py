@@ -1,0 +1,112 @@
+"""``egox-experiment --plan {smoke,cpu,paper} --out DIR``: the paper's Fig. 3 and Fig. 4 protocol in simulation.
+
+Demos come from ``egox-collect``, mixtures from ``egox-merge``, every training from ``lerobot-train`` and every
+evaluation from ``lerobot-eval``, each run as a subprocess in DIR. Each stage is cached under DIR by a key of its
+command and its inputs' keys and skipped when done; a killed run resumes (trainings from their last checkpoint).
+Outputs: DIR/results.json, DIR/results.md, DIR/fig3.png, DIR/fig4.png and DIR/videos/. See docs/experiments.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+from lerobot_egox.commands import CommandError
+from lerobot_egox.experiment.figures import plot_methods
+from lerobot_egox.experiment.plans import (
+    COLLECT_ATTEMPTS_PER_DEMO,
+    COLLECT_SEED,
+    EVAL_SEED,
+    FIG3_METHODS,
+    FIG4_METHODS,
+    PLANS,
+    TRAIN_SEED,
+    Plan,
+    Target,
+)
+from lerobot_egox.experiment.results import collect_rows, write_results
+from lerobot_egox.experiment.runner import DONE, describe, run_stages, stage_status
+from lerobot_egox.experiment.stages import Stage, build_stages
+
+
+def seeds_record(plan: Plan) -> dict:
+    """The seeds of a run: collection, training and evaluation (disjoint collection and evaluation ranges)."""
+    demos = max(plan.target_demos, plan.pretrain_demos)
+    return {
+        "collect": [COLLECT_SEED, COLLECT_SEED + COLLECT_ATTEMPTS_PER_DEMO * demos - 1],
+        "train": TRAIN_SEED,
+        "eval": [EVAL_SEED, EVAL_SEED + plan.eval_episodes - 1],
+    }
+
+
+def write_plan_record(plan: Plan, stages: list[Stage], root: Path) -> None:
+    record = {
+        "plan": {**asdict(plan), "targets": [str(t) for t in plan.targets]},
+        "seeds": seeds_record(plan),
+        "stages": [{"name": s.name, "key": s.key, "directory": s.directory} for s in stages],
+    }
+    (root / "plan.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
+def report(plan: Plan, stages: list[Stage], root: Path) -> list[dict]:
+    """Write results.json, results.md, fig3.png and fig4.png from every eval stage done so far."""
+    rows = collect_rows(stages, root)
+    seeds = seeds_record(plan)
+    evals = [s for s in stages if s.kind == "eval"]
+    missing = [s.name for s in evals if stage_status(s, root) != DONE]
+    header = (
+        f"# egox-experiment, plan `{plan.name}`\n\n{plan.description}.\n\n"
+        f"Pretraining: {plan.pretraining} (held out: "
+        + ("every target at once" if plan.pretraining == "shared" else "each target in its own pretraining")
+        + f"). Demos: {plan.target_demos} per target, {plan.pretrain_demos} per pretraining (embodiment, task). "
+        f"Seeds: collection {seeds['collect'][0]}-{seeds['collect'][1]}, training {seeds['train']}, "
+        f"evaluation {seeds['eval'][0]}-{seeds['eval'][1]}.\n"
+    )
+    if missing:
+        header += f"\n{len(missing)} of {len(evals)} evaluations not run yet.\n"
+    write_results(rows, root, header)
+    title = f"plan {plan.name}"
+    plot_methods(rows, FIG3_METHODS, root / "fig3.png", f"Fig. 3: pretraining ({title})")
+    plot_methods(rows, FIG4_METHODS, root / "fig4.png", f"Fig. 4: embodiment dreaming on Scoop ({title})")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="egox-experiment", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--plan", required=True, choices=sorted(PLANS))
+    parser.add_argument("--out", required=True, type=Path, help="run folder: every stage and result goes here")
+    parser.add_argument("--targets", default=None, help="E:T,... instead of the plan's targets (xarm7:scoop,z1:sort)")
+    parser.add_argument("--dry-run", action="store_true", help="print the stages and the estimated time, run nothing")
+    parser.add_argument("--max-hours", type=float, default=None, help="start no stage that would end past this budget")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+
+    plan = PLANS[args.plan]
+    if args.targets:
+        try:
+            plan = plan.with_targets(tuple(dict.fromkeys(Target.parse(t) for t in args.targets.split(","))))
+        except ValueError as error:
+            parser.error(str(error))
+    stages = build_stages(plan)
+    root = args.out.absolute()
+    if args.dry_run:
+        print(describe(stages, root))
+        print(f"costs: {plan.cost_source}")
+        return 0
+    root.mkdir(parents=True, exist_ok=True)
+    write_plan_record(plan, stages, root)
+    try:
+        run_stages(stages, root, max_hours=args.max_hours, progress=not args.no_progress)
+    except CommandError as error:
+        print(f"egox-experiment: {error}", file=sys.stderr)
+        return 1
+    rows = report(plan, stages, root)
+    print(f"{len(rows)} results in {root / 'results.md'}, figures {root / 'fig3.png'} and {root / 'fig4.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
