@@ -1,0 +1,113 @@
+import re
+
+import pytest
+
+from lerobot_egox.envs.registration import SIMULATED
+from lerobot_egox.experiment.plans import EVAL_SEED, PLANS, Target
+from lerobot_egox.experiment.stages import build_stages
+
+
+def by_name(stages):
+    return {stage.name: stage for stage in stages}
+
+
+def merged_pairs(merge_stage, stages):
+    """(embodiment, task) of every dataset a merge stage reads."""
+    return {(stages[name].info["embodiment"], stages[name].info["task"]) for name in merge_stage.inputs}
+
+
+def test_paper_plan_holds_out_each_target_in_its_own_pretraining():
+    plan = PLANS["paper"]
+    stages = by_name(build_stages(plan))
+    every_pair = {(e, t) for e, tasks in SIMULATED.items() for t in tasks}
+    assert len(plan.targets) == 10 and plan.target_demos == 50
+    for target in plan.targets:
+        merge = stages[f"merge/pretrain_mix_without_{target.name}"]
+        assert merged_pairs(merge, stages) == every_pair - {(target.embodiment, target.task)}
+        finetune = stages[f"train/mxt_plus_pretrained/{target.name}"]
+        pretrain = stages[finetune.inputs[1]]
+        assert pretrain.inputs == (merge.name,)
+        assert any(arg == f"--policy.path={pretrain.checkpoint}" for arg in finetune.command)
+        assert "--policy.preset=paper" in pretrain.command
+
+
+def test_shared_pretraining_holds_out_every_target_and_keeps_every_embodiment():
+    plan = PLANS["cpu"]
+    stages = by_name(build_stages(plan))
+    pairs = merged_pairs(stages["merge/pretrain_mix"], stages)
+    held = {(t.embodiment, t.task) for t in plan.targets}
+    assert not pairs & held
+    assert {("human", "sort"), ("human", "scoop")} <= pairs
+    assert {e for e, _ in pairs} == set(SIMULATED)  # every embodiment, by its other task
+
+
+def test_mxt_ablation_only_for_the_fig4_scoop_targets():
+    stages = build_stages(PLANS["paper"])
+    mxt = {
+        (s.info["embodiment"], s.info["task"])
+        for s in stages
+        if s.kind == "eval" and s.info["method"] == "mxt_pretrained"
+    }
+    assert mxt == {("xarm7", "scoop"), ("locoman", "scoop"), ("z1", "scoop")}
+    evals = [s for s in stages if s.kind == "eval"]
+    assert len(evals) == 10 * 3 * 2 + 3 * 2
+    assert {s.info["variant"] for s in evals} == {"id", "ood"}
+
+
+def test_act_baseline_uses_stock_act_with_mxt_chunk():
+    stages = by_name(build_stages(PLANS["cpu"]))
+    act = stages["train/act/z1_scoop"].command
+    assert "--policy.type=act" in act and "--policy.pretrained_backbone_weights=null" in act
+    assert "--policy.chunk_size=30" in act and "--policy.dim_model=256" in act
+
+
+@pytest.mark.parametrize("plan_name", sorted(PLANS))
+def test_evaluation_seeds_are_disjoint_from_collection_seeds(plan_name):
+    for stage in build_stages(PLANS[plan_name]):
+        args = dict(a.lstrip("-").split("=", 1) for a in stage.command[1:] if a.startswith("--") and "=" in a)
+        if stage.kind == "collect":
+            assert int(args["seed"]) + int(args["max-attempts"]) <= EVAL_SEED
+        if stage.kind == "eval":
+            assert int(args["seed"]) == EVAL_SEED
+
+
+def test_a_changed_setting_changes_the_keys_of_that_stage_and_its_dependents_only():
+    plan = PLANS["smoke"]
+    before = by_name(build_stages(plan))
+    from dataclasses import replace
+
+    after = by_name(build_stages(replace(plan, finetune_steps=plan.finetune_steps + 1)))
+    changed = {name for name in before if before[name].key != after[name].key}
+    assert changed == {
+        "train/mxt_plus_pretrained/z1_scoop",
+        "train/mxt_pretrained/z1_scoop",
+        *(f"eval/{m}/z1_scoop/{v}" for m in ("mxt_plus_pretrained", "mxt_pretrained") for v in ("id", "ood")),
+    }
+    after = by_name(build_stages(replace(plan, pretrain_demos=plan.pretrain_demos + 1)))
+    changed = {name for name in before if name in after and before[name].key != after[name].key}
+    assert "merge/pretrain_mix" in changed and "pretrain/mxt_plus" in changed
+    assert "train/act/z1_scoop" not in changed and "eval/act/z1_scoop/id" not in changed
+
+
+def test_stage_folders_carry_the_key_and_commands_use_relative_paths():
+    for stage in build_stages(PLANS["smoke"]):
+        assert re.fullmatch(rf"{stage.kind}/[a-z0-9_]+-{stage.key[:10]}", stage.directory)
+        paths = [a.split("=", 1)[1] for a in stage.command[1:] if a.startswith(("--root=", "--output_dir=", "--out="))]
+        assert paths == [stage.output]
+
+
+def test_cpu_plan_fits_twelve_hours_in_stages_under_two_hours():
+    stages = build_stages(PLANS["cpu"])
+    assert sum(s.estimate_s for s in stages) < 12 * 3600
+    assert max(s.estimate_s for s in stages) < 2 * 3600
+    targets = {str(t) for t in PLANS["cpu"].targets}
+    assert {"xarm7:scoop", "locoman:scoop", "z1:scoop"} <= targets
+    assert sum(t.endswith(":sort") for t in targets) >= 2
+
+
+def test_target_parsing_names_the_choices():
+    assert Target.parse("xarm7:scoop") == Target("xarm7", "scoop")
+    with pytest.raises(ValueError, match="EMBODIMENT:TASK"):
+        Target.parse("human:sort")
+    with pytest.raises(ValueError, match="EMBODIMENT:TASK"):
+        Target.parse("xarm7-scoop")

@@ -1,0 +1,113 @@
+"""The smoke plan end to end (collect, merge, pretrain, finetune, eval through the stock CLIs), then caching,
+resuming and the dry run on its outputs without running it again."""
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from lerobot_egox.commands import CommandError, console_script
+from lerobot_egox.experiment.plans import PLANS
+from lerobot_egox.experiment.runner import PENDING, RESUMABLE, run_stage, run_stages, stage_command, stage_status
+from lerobot_egox.experiment.stages import Stage, build_stages
+from lerobot_egox.scripts.experiment import main
+
+STOCK_TOOLS = {"egox-collect", "egox-merge", "lerobot-train", "lerobot-eval"}
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("experiment") / "smoke"
+    assert main(["--plan", "smoke", "--out", str(root), "--no-progress"]) == 0
+    return root
+
+
+def test_smoke_plan_writes_results_figures_and_videos(smoke_run):
+    rows = json.loads((smoke_run / "results.json").read_text())
+    cells = {(r["method"], r["variant"]) for r in rows}
+    methods = ("act", "mxt_plus_scratch", "mxt_plus_pretrained", "mxt_pretrained")
+    assert cells == {(m, v) for m in methods for v in ("id", "ood")}
+    for row in rows:
+        assert {
+            "embodiment",
+            "task",
+            "variant",
+            "method",
+            "success_rate",
+            "ci95",
+            "score",
+            "n_episodes",
+            "seed",
+            "checkpoint",
+        } <= set(row)
+        assert (row["embodiment"], row["task"], row["n_episodes"]) == ("z1", "scoop", 1)
+        assert row["ci95"][0] <= row["success_rate"] <= row["ci95"][1]
+        assert (smoke_run / row["checkpoint"] / "model.safetensors").is_file()
+        assert (smoke_run / row["video"]).stat().st_size > 0
+    assert "| z1 | scoop | ood | mxt_plus_pretrained |" in (smoke_run / "results.md").read_text()
+    for figure in ("fig3.png", "fig4.png"):
+        assert (smoke_run / figure).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_every_stage_ran_a_stock_cli_and_seeds_are_recorded(smoke_run):
+    records = [json.loads(p.read_text()) for p in smoke_run.glob("*/*/stage.json")]
+    assert len(records) == len(build_stages(PLANS["smoke"]))
+    assert {r["command"][0] for r in records} == STOCK_TOOLS
+    seeds = json.loads((smoke_run / "plan.json").read_text())["seeds"]
+    assert seeds["collect"][1] < seeds["eval"][0]
+
+
+def test_a_second_run_skips_every_done_stage(smoke_run):
+    stages = build_stages(PLANS["smoke"])
+    assert run_stages(stages, smoke_run, progress=False) == []
+
+
+def test_dry_run_lists_stages_with_status_and_estimate_and_runs_nothing(smoke_run, tmp_path, capsys):
+    assert main(["--plan", "smoke", "--out", str(smoke_run), "--dry-run"]) == 0
+    done = capsys.readouterr().out
+    assert "21 stages, 21 done; estimated time for the rest on this machine: 0m00s" in done
+    fresh = tmp_path / "fresh"
+    assert main(["--plan", "smoke", "--out", str(fresh), "--dry-run", "--targets", "xarm7:sort"]) == 0
+    out = capsys.readouterr().out
+    assert "0 done" in out and "collect/xarm7_sort_1" in out and "$ lerobot-eval" in out
+    assert "mxt_pretrained" not in out  # Sort is not in Fig. 4
+    assert not fresh.exists()
+
+
+def test_an_interrupted_training_resumes_from_its_last_checkpoint(smoke_run):
+    stage = next(s for s in build_stages(PLANS["smoke"]) if s.name == "train/mxt_plus_scratch/z1_scoop")
+    checkpoints = smoke_run / stage.output / "checkpoints"
+    # as if killed after the step-1 checkpoint: no record, no step-2 checkpoint
+    (smoke_run / stage.directory / "stage.json").unlink()
+    for leftover in (checkpoints / "000002").rglob("*"):
+        if leftover.is_file():
+            leftover.unlink()
+    for folder in sorted((checkpoints / "000002").rglob("*"), reverse=True):
+        folder.rmdir()
+    (checkpoints / "000002").rmdir()
+    (checkpoints / "last").unlink()
+    os.symlink("000001", checkpoints / "last")
+    assert stage_status(stage, smoke_run) == RESUMABLE
+    assert stage_command(stage, smoke_run)[1:] == [
+        "--resume=true",
+        f"--config_path={stage.output}/checkpoints/last/pretrained_model/train_config.json",
+    ]
+    run_stage(stage, smoke_run)
+    assert (checkpoints / "last").resolve().name == "000002"
+    assert run_stages(build_stages(PLANS["smoke"]), smoke_run, progress=False) == []
+
+
+def test_a_training_killed_before_its_first_checkpoint_starts_again(tmp_path):
+    stage = next(s for s in build_stages(PLANS["smoke"]) if s.name == "train/act/z1_scoop")
+    (tmp_path / stage.output).mkdir(parents=True)
+    assert stage_status(stage, tmp_path) == PENDING
+    assert stage_command(stage, tmp_path) == list(stage.command)
+
+
+def test_a_failing_stage_names_itself_and_its_log_and_records_nothing(tmp_path):
+    command = (console_script("egox-collect"), "--embodiment=nobody", "--task=sort", "--root=collect/x/data")
+    stage = Stage("collect/bad", "collect", command, (), "0" * 64, "collect/bad-0000000000", 1.0)
+    with pytest.raises(CommandError, match=r"stage collect/bad failed .*log.txt.*invalid choice: 'nobody'"):
+        run_stage(stage, tmp_path)
+    assert not (tmp_path / stage.directory / "stage.json").exists()
