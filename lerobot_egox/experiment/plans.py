@@ -6,7 +6,7 @@ so changing any budget here re-runs exactly the stages it affects.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, SIMULATED, TASK_NAMES
 
@@ -59,8 +59,9 @@ ENV_STEPS_PER_S: dict[tuple[str, str], float] = {
     ("human", "sort"): 19.3,
     ("human", "scoop"): 15.2,
 }
-# Start-up of one CLI process (imports, dataset and policy construction), measured with the smoke plan.
-PROCESS_START_S = 12.0
+# Start-up of one CLI process (imports, dataset and policy construction): egox-collect 10-13 s, lerobot-train 14 s,
+# lerobot-eval 17 s for the smoke plan's tiny jobs at load average 2.6 (2026-12-16).
+PROCESS_START_S = 15.0
 
 
 @dataclass(frozen=True)
@@ -140,8 +141,6 @@ class Plan:
 
     def with_targets(self, targets: tuple[Target, ...]) -> Plan:
         """The same plan on other targets."""
-        from dataclasses import replace
-
         return replace(self, targets=targets)
 
     def episode_steps(self, task: str, *, evaluation: bool) -> int:
@@ -194,7 +193,7 @@ PLANS: dict[str, Plan] = {
         act_args=(*ACT_ARGS, "--policy.dim_model=32", "--policy.dim_feedforward=64", "--policy.n_encoder_layers=1"),
         step_s={"act": 0.3, "mxt_plus": 0.3, "mxt": 0.3},
         policy_step_s=0.02,
-        cost_source="smoke run on the 2-core CPU machine (2026-12-16, load average about 3)",
+        cost_source="process start-up measured with the smoke plan on the 2-core CPU machine (2026-12-16)",
     ),
     "cpu": Plan(
         name="cpu",
@@ -219,9 +218,15 @@ PLANS: dict[str, Plan] = {
         checkpoint_every=1000,
         eval_episodes=10,
         act_args=(*ACT_ARGS, "--policy.dim_model=256", "--policy.dim_feedforward=1024"),
-        step_s={"act": 0.45, "mxt_plus": 0.26, "mxt": 0.18},
-        policy_step_s=0.004,
-        cost_source="",
+        # MXT+ and MXT: update step plus loading at batch 8, small preset, 96x96 (docs/mxt_plus.md, 31.5 and 45.0
+        # samples/s); ACT at dim 256 / feedforward 1024 (19 M parameters): the docs' 1.5 s of the 52 M default ACT
+        # scaled by parameter count, not measured
+        step_s={"act": 0.55, "mxt_plus": 0.254, "mxt": 0.178},
+        policy_step_s=0.004,  # a 12 ms chunk every 10 env steps (docs/mxt_plus.md), ACT 39 ms at its chunk of 100
+        cost_source=(
+            "collection and env speeds from docs/simulation.md, MXT+/MXT step costs from docs/mxt_plus.md "
+            "(bench_policies.py, 2-core CPU), ACT scaled from its default size by parameter count"
+        ),
     ),
     "paper": Plan(
         name="paper",

@@ -96,8 +96,9 @@ def run_stages(
 ) -> list[Stage]:
     """Run every stage not yet done, in order; returns the stages it ran.
 
-    With ``max_hours`` a stage is started only if its estimate still fits in the budget; the run then stops and a
-    later call goes on from there. The progress bar counts estimated seconds, so its ETA follows the real pace.
+    With ``max_hours`` a stage after the first is started only if its estimate still fits in the budget; the run
+    then stops and a later call goes on from there. The progress bar counts estimated seconds, so its ETA follows
+    the real pace.
     """
     todo = [stage for stage in stages if stage_status(stage, root) != DONE]
     budget_s = None if max_hours is None else max_hours * 3600.0
@@ -112,7 +113,7 @@ def run_stages(
     start = time.monotonic()
     for index, stage in enumerate(todo):
         elapsed = time.monotonic() - start
-        if budget_s is not None and elapsed + stage.estimate_s > budget_s:
+        if budget_s is not None and index > 0 and elapsed + stage.estimate_s > budget_s:
             bar.write(
                 f"stopping within --max-hours {max_hours}: {len(todo) - index} stages left "
                 f"(about {format_duration(sum(s.estimate_s for s in todo[index:]))}); run the same command again"

@@ -41,8 +41,9 @@ def test_shared_pretraining_holds_out_every_target_and_keeps_every_embodiment():
     assert {e for e, _ in pairs} == set(SIMULATED)  # every embodiment, by its other task
 
 
-def test_mxt_ablation_only_for_the_fig4_scoop_targets():
-    stages = build_stages(PLANS["paper"])
+@pytest.mark.parametrize(("plan_name", "n_targets"), [("paper", 10), ("cpu", 5)])
+def test_mxt_ablation_only_for_the_fig4_scoop_targets(plan_name, n_targets):
+    stages = build_stages(PLANS[plan_name])
     mxt = {
         (s.info["embodiment"], s.info["task"])
         for s in stages
@@ -50,7 +51,7 @@ def test_mxt_ablation_only_for_the_fig4_scoop_targets():
     }
     assert mxt == {("xarm7", "scoop"), ("locoman", "scoop"), ("z1", "scoop")}
     evals = [s for s in stages if s.kind == "eval"]
-    assert len(evals) == 10 * 3 * 2 + 3 * 2
+    assert len(evals) == n_targets * 3 * 2 + 3 * 2
     assert {s.info["variant"] for s in evals} == {"id", "ood"}
 
 
