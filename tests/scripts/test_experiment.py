@@ -66,7 +66,8 @@ def test_a_second_run_skips_every_done_stage(smoke_run):
 def test_dry_run_lists_stages_with_status_and_estimate_and_runs_nothing(smoke_run, tmp_path, capsys):
     assert main(["--plan", "smoke", "--out", str(smoke_run), "--dry-run"]) == 0
     done = capsys.readouterr().out
-    assert "21 stages, 21 done; estimated time for the rest on this machine: 0m00s" in done
+    n = len(build_stages(PLANS["smoke"]))
+    assert f"{n} stages, {n} done; estimated time for the rest on this machine: 0m00s" in done
     fresh = tmp_path / "fresh"
     assert main(["--plan", "smoke", "--out", str(fresh), "--dry-run", "--targets", "xarm7:sort"]) == 0
     out = capsys.readouterr().out
@@ -108,6 +109,6 @@ def test_a_training_killed_before_its_first_checkpoint_starts_again(tmp_path):
 def test_a_failing_stage_names_itself_and_its_log_and_records_nothing(tmp_path):
     command = (console_script("egox-collect"), "--embodiment=nobody", "--task=sort", "--root=collect/x/data")
     stage = Stage("collect/bad", "collect", command, (), "0" * 64, "collect/bad-0000000000", 1.0)
-    with pytest.raises(CommandError, match=r"stage collect/bad failed .*log.txt.*invalid choice: 'nobody'"):
+    with pytest.raises(CommandError, match=r"(?s)stage collect/bad failed .*log.txt.*invalid choice: 'nobody'"):
         run_stage(stage, tmp_path)
     assert not (tmp_path / stage.directory / "stage.json").exists()
