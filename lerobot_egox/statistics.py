@@ -18,7 +18,10 @@ import numpy as np
 
 from lerobot_egox import layout
 
-MIN_STD = 1e-6
+# The smallest spread normalisation divides by, in the stored units: 1 cm, 0.01 rad, 0.01 of a rotation-matrix
+# entry. Dimensions that barely move (a fixed camera's body pose, the keypoints of a rigid tool) then stay near 0
+# instead of turning simulation noise into inputs of many standard deviations.
+MIN_STD = 1e-2
 
 
 class RunningStats:
@@ -70,6 +73,12 @@ def embodiments_in_stats(stats: dict) -> list[str]:
     """Names of the embodiments that have per-embodiment statistics in a stats dict."""
     prefix = f"{layout.STATE_KEY}@"
     return sorted(key[len(prefix) :] for key in stats if key.startswith(prefix))
+
+
+def frame_count(stats: dict, embodiment: str) -> int:
+    """Number of frames of one embodiment in the dataset the statistics describe."""
+    value = stats[layout.embodiment_stats_key(layout.STATE_KEY, embodiment)]["count"]
+    return int(np.asarray(value).reshape(-1)[0])
 
 
 def valid_stats(stats: dict, feature_key: str, embodiment: str, min_std: float = MIN_STD) -> dict[str, np.ndarray]:

@@ -8,7 +8,7 @@ import pytest
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import get_embodiment
-from lerobot_egox.statistics import embodiments_in_stats, valid_stats
+from lerobot_egox.statistics import MIN_STD, embodiments_in_stats, frame_count, valid_stats
 from lerobot_egox.synthetic import write_synthetic_dataset
 
 
@@ -53,13 +53,39 @@ def assert_valid_stats_match_frames(root, embodiments):
             got = valid_stats(stats, key, name)
             valid = count > 0
             assert np.allclose(got["mean"][valid], mean[valid], atol=1e-4)
-            assert np.allclose(got["std"][valid], np.maximum(std[valid], 1e-6), atol=1e-4)
+            assert np.allclose(got["std"][valid], np.maximum(std[valid], MIN_STD), atol=1e-4)
             assert np.array_equal(got["valid_count"], count)
             assert np.all(got["mean"][~valid] == 0) and np.all(got["std"][~valid] == 1)
 
 
 def test_valid_stats_match_numpy_over_valid_entries(two_embodiment_dataset):
     assert_valid_stats_match_frames(two_embodiment_dataset, ["xarm7", "g1"])
+
+
+def test_near_constant_dimensions_are_not_blown_up():
+    """A dimension that barely moves (a fixed camera's body pose, a rigid tool's keypoints) normalises with the
+    1 cm / 0.01 rad floor, so a deviation of 1e-4 at evaluation stays a small input, not a 100-sigma one."""
+    frames, dims = 50, 3
+    rng = np.random.default_rng(0)
+    values = np.stack([np.zeros(frames), 1.0 + 3e-6 * rng.standard_normal(frames), rng.normal(0, 0.2, frames)], 1)
+    mean, std = values.mean(0), values.std(0)
+    stats = {
+        layout.embodiment_stats_key(layout.STATE_KEY, "z1"): {"mean": mean, "std": std, "count": np.array([frames])},
+        layout.embodiment_stats_key(layout.STATE_MASK_KEY, "z1"): {
+            "mean": np.ones(dims),
+            "std": np.zeros(dims),
+            "count": np.array([frames]),
+        },
+    }
+    for key in ("min", "max"):
+        for entry in stats.values():
+            entry[key] = np.zeros(dims)
+    got = valid_stats(stats, layout.STATE_KEY, "z1")
+    assert MIN_STD == 1e-2
+    assert np.allclose(got["std"][:2], MIN_STD) and got["std"][2] == pytest.approx(std[2], rel=1e-5)
+    deviation = (values[0] + 1e-4 - got["mean"]) / got["std"]
+    assert np.all(np.abs(deviation[:2]) < 0.05)
+    assert frame_count(stats, "z1") == frames
 
 
 def test_missing_embodiment_statistics_say_what_to_do(two_embodiment_dataset):
