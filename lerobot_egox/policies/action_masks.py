@@ -23,7 +23,9 @@ BITS = 8
 
 def read_action_masks(root: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(N, 57) bool action masks of frames ``index = 0 .. N-1`` and (N,) episode indices, from the parquet files
-    under ``root/data``. Raises if the dataset's ``index`` column is not ``0 .. N-1`` or an episode is split."""
+    under ``root/data``, with ``N`` the highest index + 1. Frames whose data file is not on disk (a hub dataset
+    downloaded for a ``--dataset.episodes`` subset only) get episode -1. Raises if a frame index appears twice or
+    an episode's frames are not one contiguous index range."""
     import pyarrow.parquet as pq
 
     files = sorted((Path(root) / "data").glob("*/*.parquet"))
@@ -46,14 +48,17 @@ def read_action_masks(root: str | Path) -> tuple[np.ndarray, np.ndarray]:
     index, episode, mask = np.concatenate(indices), np.concatenate(episodes), np.concatenate(masks)
     if not len(index):
         raise ValueError(f"{root}: the data files hold no frames")
-    order = np.argsort(index, kind="stable")
-    index, episode, mask = index[order], episode[order], mask[order]
-    if not np.array_equal(index, np.arange(len(index))):
-        raise ValueError(f"{root}: the 'index' column of the data files is not 0 .. {len(index) - 1} (one per frame)")
-    starts = np.flatnonzero(np.diff(episode, prepend=episode[0] - 1))
-    if len(np.unique(episode)) != len(starts):
+    if len(np.unique(index)) != len(index):
+        raise ValueError(f"{root}: a frame 'index' appears more than once in the data files")
+    n_frames = int(index.max()) + 1
+    all_masks = np.zeros((n_frames, layout.ACTION.size), dtype=bool)
+    all_episodes = np.full(n_frames, -1, dtype=np.int64)
+    all_masks[index], all_episodes[index] = mask, episode
+    runs = all_episodes[np.flatnonzero(np.diff(all_episodes, prepend=all_episodes[0] - 1))]
+    runs = runs[runs >= 0]
+    if len(np.unique(runs)) != len(runs):
         raise ValueError(f"{root}: an episode's frames are not contiguous in the 'index' column")
-    return mask, episode
+    return all_masks, all_episodes
 
 
 class ChunkActionMasks:
@@ -64,8 +69,9 @@ class ChunkActionMasks:
         self.packed = torch.from_numpy(np.packbits(masks, axis=1, bitorder="little"))
         starts = np.flatnonzero(np.diff(episodes, prepend=episodes[0] - 1))
         ends = np.append(starts[1:], len(episodes))
-        # Per frame, the end (exclusive) of its episode; int32 (4 bytes per frame).
-        self.episode_end = torch.from_numpy(np.repeat(ends, ends - starts).astype(np.int32))
+        # Per frame, the end (exclusive) of its episode, 0 for frames not on disk; int32 (4 bytes per frame).
+        episode_end = np.repeat(ends, ends - starts)
+        self.episode_end = torch.from_numpy(np.where(episodes >= 0, episode_end, 0).astype(np.int32))
         self.bit = torch.tensor([1 << i for i in range(BITS)], dtype=torch.uint8)
         self.n_frames = len(masks)
 
@@ -89,6 +95,11 @@ class ChunkActionMasks:
         if bool((index < 0).any() | (index >= self.n_frames).any()):
             raise ValueError(f"the batch's 'index' lies outside the {self.n_frames} frames this policy read masks of")
         end = self.episode_end[index].long().unsqueeze(1)
+        if bool((end == 0).any()):
+            raise ValueError(
+                "the batch holds frames whose data files were not on disk when the policy read the action masks: "
+                "download every episode you train on before building the policy (a --dataset.episodes subset is fine)"
+            )
         if bool((keep & (frames >= end)).any()):
             raise ValueError(
                 f"the batch's 'index' and '{layout.ACTION_KEY}_is_pad' do not match the dataset this policy read "

@@ -74,8 +74,9 @@ def test_mask_buffers_are_compact_and_not_saved(hand_leaves_dataset):
 
 @pytest.fixture(scope="module")
 def policy_and_batch(hand_leaves_dataset):
-    """A policy built as lerobot-train builds it and a training batch with masked future targets."""
-    policy = build_policy(hand_leaves_dataset, repo_id=REPO_ID).train()
+    """A policy built as lerobot-train builds it and a training batch with masked future targets. The policy is
+    in evaluation mode so that repeated loss calls agree (no random shift, no move of the dreaming centre)."""
+    policy = build_policy(hand_leaves_dataset, repo_id=REPO_ID).eval()
     batch = next(training_batches(policy, hand_leaves_dataset, 16, REPO_ID))
     assert "index" in batch  # the preprocessor keeps LeRobot's global frame index
     valid = policy._target_valid(batch)
@@ -146,7 +147,7 @@ def test_finetune_loading_reads_the_new_datasets_masks_and_inference_loading_doe
     meta = dataset_meta(hand_leaves_dataset, REPO_ID)
     finetune = MXTPlusPolicy.from_pretrained(tmp_path / "model", dataset_stats=meta.stats, dataset_meta=meta)
     assert torch.equal(finetune.chunk_action_masks.packed, policy.chunk_action_masks.packed)
-    torch.testing.assert_close(finetune.forward(batch)[0], policy.forward(batch)[0], atol=1e-6, rtol=0)
+    torch.testing.assert_close(finetune.eval().forward(batch)[0], policy.forward(batch)[0], atol=1e-6, rtol=0)
     assert MXTPlusPolicy.from_pretrained(tmp_path / "model").chunk_action_masks is None
 
 
@@ -169,12 +170,37 @@ def _write_data_file(root: Path, index: list[int], episodes: list[int]) -> None:
 
 @pytest.mark.parametrize(
     ("index", "episodes", "message"),
-    [([0, 2, 3], [0, 0, 1], "not 0 .. 2"), ([0, 1, 2], [0, 1, 0], "not contiguous")],
+    [
+        ([0, 2, 3], [0, 0, 1], "not contiguous"),
+        ([0, 1, 2], [0, 1, 0], "not contiguous"),
+        ([0, 1, 1], [0, 0, 0], "more than once"),
+    ],
 )
 def test_inconsistent_data_files_are_refused(tmp_path, index, episodes, message):
     _write_data_file(tmp_path, index, episodes)
     with pytest.raises(ValueError, match=re.escape(message)):
         ChunkActionMasks.from_dataset(tmp_path)
+
+
+def test_masks_of_a_partly_downloaded_dataset(hand_leaves_dataset, tmp_path):
+    """A hub dataset downloaded for ``--dataset.episodes=[1]`` has only that episode's data files: the masks of its
+    frames are read, and a batch holding a frame of a missing file is refused clearly."""
+    import shutil
+
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "partial"
+    shutil.copytree(hand_leaves_dataset, root)
+    (path,) = sorted((root / "data").glob("*/*.parquet"))
+    table = pq.read_table(path)
+    pq.write_table(table.filter(pc.equal(table["episode_index"], 1)), path.with_name("file-001.parquet"))
+    path.unlink()  # episode 0's file was not downloaded
+    masks = ChunkActionMasks.from_dataset(root)
+    index, is_pad, expected = _per_step_masks_from_lerobot(hand_leaves_dataset, REPO_ID, 30, episodes=[1])
+    assert torch.equal(masks.gather(index, 30, is_pad), expected & ~is_pad.unsqueeze(-1))
+    with pytest.raises(ValueError, match="not on disk"):
+        masks.gather(torch.tensor([3]), 30, torch.zeros(1, 30, dtype=torch.bool))
 
 
 def test_a_dataset_without_local_data_files_is_refused(tmp_path):
