@@ -1,7 +1,9 @@
 """Configurations of MXT+ (``--policy.type=mxt_plus``) and its no-dreaming ablation MXT (``--policy.type=mxt``).
 
-Model sizes come from a preset (``small``: a from-scratch CNN and a narrow trunk that train fast on a laptop CPU;
-``paper``: a ResNet18-class backbone, width 192, 4 + 4 layers). Any size field set explicitly overrides the preset.
+Model sizes come from a preset: ``small`` (a from-scratch CNN with a 6x6 grid at 96x96 and a 64-wide trunk that
+train fast on a laptop CPU), ``medium`` (a 12x12 image grid at 96x96 and a 128-wide trunk, for the harder tasks on
+CPU) and ``paper`` (a ResNet18-class backbone with a 6x6 grid at 96x96, width 192, 4 + 4 layers, for a GPU). Any
+size field set explicitly overrides the preset.
 """
 
 from __future__ import annotations
@@ -28,6 +30,18 @@ PRESETS: dict[str, dict[str, int | str]] = {
         "n_output_tokens": 4,
         "expert_hidden_dim": 256,
     },
+    "medium": {
+        "image_backbone": "small_cnn_fine",
+        "dim_model": 128,
+        "n_heads": 8,
+        "dim_feedforward": 256,
+        "n_encoder_layers": 3,
+        "n_decoder_layers": 3,
+        "n_image_tokens": 8,
+        "n_state_tokens": 1,
+        "n_output_tokens": 8,
+        "expert_hidden_dim": 256,
+    },
     "paper": {
         "image_backbone": "resnet18",
         "dim_model": 192,
@@ -41,7 +55,9 @@ PRESETS: dict[str, dict[str, int | str]] = {
         "expert_hidden_dim": 512,
     },
 }
-IMAGE_BACKBONES = ("small_cnn", "resnet18")
+# small_cnn: stride 16 (6x6 at 96x96); small_cnn_fine: stride 8 (12x12); resnet18: ResNet18 up to layer3, stride 16.
+IMAGE_BACKBONES = ("small_cnn", "small_cnn_fine", "resnet18")
+IMAGE_AUGMENTATIONS = ("none", "random_shift")
 DREAM_IMAGE_SOURCE = "image"
 DREAM_STATE_SOURCES = ("robot_joints", "ee_joints")
 DREAM_TARGETS = ("latent", "state")
@@ -56,12 +72,19 @@ class MXTPlusConfig(PreTrainedConfig):
     MLP experts, and embodiment dreaming (future embodiment latents supervised by EMA teachers).
 
     ``embodiments`` is filled from the training dataset's per-embodiment statistics; finetuning on a dataset with a
-    new embodiment appends it (fresh tokenizers and experts). ``action_loss_weights`` maps an action slot name
-    (``right_ee_pose``) or ``<embodiment>.<slot>`` to its loss weight (default 1); ``dream_loss_weights`` maps an
-    embodiment to its dreaming loss weight (default ``dream_loss_weight``). ``missing_modality`` chooses how a
-    missing observation modality enters the trunk: excluded by a boolean attention mask, or replaced by a learned
-    placeholder token. ``dream_target`` is ``latent`` (cosine + beta * smooth-L1 of norms against EMA teacher
-    latents) or ``state`` (smooth-L1 against the future normalised joint state).
+    new embodiment appends it (fresh tokenizers and experts). ``missing_modality`` chooses how a missing observation
+    modality enters the trunk: excluded by a boolean attention mask, or replaced by a learned placeholder token.
+    ``dream_target`` is ``latent`` (cosine + beta * smooth-L1 of norms against centred EMA teacher latents) or
+    ``state`` (smooth-L1 against the future normalised joint state).
+
+    Loss (docs/mxt_plus.md, "Loss weighting"): a sample's action loss is the weighted mean, over the action slots
+    valid in that sample, of each slot's masked L1 (``action_loss_weights`` maps a slot name ``right_ee_pose`` or
+    ``<embodiment>.<slot>`` to its weight, default 1), so its scale does not grow with an embodiment's number of
+    slots; the dreaming loss is added with ``dream_loss_weight`` (per embodiment: ``dream_loss_weights``). The batch
+    loss is the mean over samples of each sample's loss times its embodiment's mixture weight, proportional to
+    ``frames_e ** -mixture_balance`` and averaging 1 over the training dataset's frames: ``mixture_balance`` 0 weighs
+    every frame alike (LeRobot samples frames uniformly), 1 weighs every embodiment alike whatever its number of
+    frames. ``embodiment_loss_weights`` multiplies on top.
     """
 
     n_obs_steps: int = 1
@@ -78,7 +101,7 @@ class MXTPlusConfig(PreTrainedConfig):
         }
     )
 
-    # Size preset: "small" (fast on CPU) or "paper" (ResNet18-class backbone, width 192, 4 + 4 layers).
+    # Size preset: "small" (fast on CPU), "medium" (finer image grid, width 128) or "paper" (ResNet18-class, width 192).
     preset: str = "small"
     # Size fields left unset take the preset's value.
     image_backbone: str | None = None
@@ -92,6 +115,10 @@ class MXTPlusConfig(PreTrainedConfig):
     n_output_tokens: int | None = None
     expert_hidden_dim: int | None = None
     dropout: float = 0.1
+    # Training-only image augmentation: "random_shift" pads by random_shift_pixels (edge replicate) and crops back
+    # at a random integer offset per sample (DrQ); inference never augments.
+    image_augmentation: str = "random_shift"
+    random_shift_pixels: int = 4
     shared_image_backbone: bool = False
     missing_modality: str = "mask"
     embodiment_token: bool = True
@@ -99,6 +126,9 @@ class MXTPlusConfig(PreTrainedConfig):
     # Embodiments with tokenizers and experts; filled from the dataset's per-embodiment statistics.
     embodiments: list[str] = field(default_factory=list)
     action_loss_weights: dict[str, float] = field(default_factory=dict)
+    # Balance of the training mixture across embodiments: 0 frame-uniform, 1 every embodiment alike.
+    mixture_balance: float = 1.0
+    embodiment_loss_weights: dict[str, float] = field(default_factory=dict)
 
     dreaming: bool = True
     # Future frame offsets K whose embodiment latents the dreaming expert predicts.
@@ -109,6 +139,9 @@ class MXTPlusConfig(PreTrainedConfig):
     # Per-embodiment dreaming loss weights (lambda_dream^e), overriding dream_loss_weight for those embodiments.
     dream_loss_weights: dict[str, float] = field(default_factory=dict)
     dream_beta: float = 0.1
+    # Latent targets are centred by a running mean of the teacher's latents (as DINO centres its teacher), so the
+    # cosine compares what differs between frames rather than the latents' common component.
+    dream_center_momentum: float = 0.9
     # EMA teacher decay alpha: teacher <- alpha * teacher + (1 - alpha) * student after each optimizer step.
     ema_decay: float = 0.99
 
@@ -131,6 +164,16 @@ class MXTPlusConfig(PreTrainedConfig):
             raise ValueError(f"missing_modality must be one of {MISSING_MODALITY_MODES}, got {self.missing_modality!r}")
         if self.n_obs_steps != 1:
             raise ValueError(f"MXT+ uses one observation step; got n_obs_steps={self.n_obs_steps}")
+        if self.image_augmentation not in IMAGE_AUGMENTATIONS:
+            raise ValueError(
+                f"image_augmentation must be one of {IMAGE_AUGMENTATIONS}, got {self.image_augmentation!r}"
+            )
+        if self.random_shift_pixels < 0:
+            raise ValueError(f"random_shift_pixels must be >= 0, got {self.random_shift_pixels}")
+        if not 0.0 <= self.mixture_balance <= 1.0:
+            raise ValueError(f"mixture_balance must be in [0, 1], got {self.mixture_balance}")
+        if set(self.embodiment_loss_weights) - set(EMBODIMENTS):
+            raise ValueError(f"embodiment_loss_weights keys must be embodiments of {sorted(EMBODIMENTS)}")
         if self.n_action_steps > self.chunk_size:
             raise ValueError(f"n_action_steps {self.n_action_steps} exceeds chunk_size {self.chunk_size}")
         if self.temporal_ensemble_coeff is not None and self.n_action_steps > 1:
@@ -152,6 +195,14 @@ class MXTPlusConfig(PreTrainedConfig):
             raise ValueError(f"dream_target must be one of {DREAM_TARGETS}, got {self.dream_target!r}")
         if set(self.dream_loss_weights) - set(EMBODIMENTS):
             raise ValueError(f"dream_loss_weights keys must be embodiments of {sorted(EMBODIMENTS)}")
+        if self.dream_target == "latent" and not self.embodiment_token:
+            raise ValueError(
+                "latent dreaming needs embodiment_token=true: the student embodiment tokenizer A_e, whose EMA copy "
+                "makes the targets, is trained through its token in the trunk, and would otherwise stay at its "
+                "initialisation. Use --policy.dream_target=state or keep --policy.embodiment_token=true"
+            )
+        if not 0.0 <= self.dream_center_momentum < 1.0:
+            raise ValueError(f"dream_center_momentum must be in [0, 1), got {self.dream_center_momentum}")
         if not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in (0, 1), got {self.ema_decay}")
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import copy
 import math
 from collections import deque
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -43,7 +43,7 @@ from lerobot_egox.policies.configuration_mxt_plus import (
     MXTConfig,
     MXTPlusConfig,
 )
-from lerobot_egox.statistics import embodiments_in_stats, valid_stats
+from lerobot_egox.statistics import embodiments_in_stats, frame_count, valid_stats
 
 IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
 STATE_PAD_KEY = f"{layout.STATE_KEY}_is_pad"
@@ -52,10 +52,13 @@ INDEX_KEY = "index"
 
 
 class SmallCNN(nn.Module):
-    """A small from-scratch convolutional backbone: a 4x4 patchify stem then two stride-2 conv blocks (1/16)."""
+    """A small from-scratch convolutional backbone: a 4x4 patchify stem then two 3x3 conv blocks, both of stride 2
+    (``stride=16``: a 6x6 grid at 96x96) or the last of stride 1 (``stride=8``: 12x12)."""
 
-    def __init__(self, out_channels: int) -> None:
+    def __init__(self, out_channels: int, stride: int = 16) -> None:
         super().__init__()
+        if stride not in (8, 16):
+            raise ValueError(f"SmallCNN stride must be 8 or 16, got {stride}")
         widths = (32, 64, out_channels)
         self.net = nn.Sequential(
             nn.Conv2d(3, widths[0], kernel_size=4, stride=4),
@@ -64,7 +67,7 @@ class SmallCNN(nn.Module):
             nn.Conv2d(widths[0], widths[1], kernel_size=3, stride=2, padding=1),
             nn.GroupNorm(8, widths[1]),
             nn.SiLU(),
-            nn.Conv2d(widths[1], widths[2], kernel_size=3, stride=2, padding=1),
+            nn.Conv2d(widths[1], widths[2], kernel_size=3, stride=stride // 8, padding=1),
             nn.GroupNorm(8, widths[2]),
             nn.SiLU(),
         )
@@ -75,13 +78,36 @@ class SmallCNN(nn.Module):
 
 
 def _resnet18() -> nn.Module:
-    """A ResNet18 without its pooling and classifier, GroupNorm instead of BatchNorm, random init (1/32)."""
+    """A ResNet18 up to ``layer3`` (stride 16: a 6x6 grid at 96x96, where the full network's stride 32 leaves 3x3),
+    GroupNorm instead of BatchNorm, random init."""
     import torchvision
 
     net = torchvision.models.resnet18(weights=None, norm_layer=lambda c: nn.GroupNorm(32, c))
-    body = nn.Sequential(*list(net.children())[:-2])
-    body.out_channels = 512
+    body = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3)
+    body.out_channels = 256
     return body
+
+
+def _backbone(name: str, dim: int) -> nn.Module:
+    if name == "small_cnn":
+        return SmallCNN(dim, stride=16)
+    if name == "small_cnn_fine":
+        return SmallCNN(dim, stride=8)
+    return _resnet18()
+
+
+def random_shift(images: Tensor, pixels: int) -> Tensor:
+    """DrQ's random shift: pad each image by ``pixels`` (edge replicate) and crop it back at a random integer
+    offset in ``[-pixels, pixels]`` per sample and axis. (B, C, H, W) -> (B, C, H, W)."""
+    if pixels == 0:
+        return images
+    b, _, h, w = images.shape
+    padded = F.pad(images, (pixels, pixels, pixels, pixels), mode="replicate")
+    shift = torch.randint(0, 2 * pixels + 1, (b, 2), device=images.device)
+    rows = (torch.arange(h, device=images.device) + shift[:, :1]).view(b, h, 1)
+    cols = (torch.arange(w, device=images.device) + shift[:, 1:]).view(b, 1, w)
+    batch = torch.arange(b, device=images.device).view(b, 1, 1)
+    return padded.permute(0, 2, 3, 1)[batch, rows, cols].permute(0, 3, 1, 2)
 
 
 def sinusoidal_2d(height: int, width: int, dim: int) -> Tensor:
@@ -95,23 +121,26 @@ def sinusoidal_2d(height: int, width: int, dim: int) -> Tensor:
 
 
 class ImageEncoder(nn.Module):
-    """Visual backbone -> per-location features of width ``dim`` plus 2D position features: (B, L, dim)."""
+    """Visual backbone -> a feature map of width ``dim`` (B, dim, h, w); :meth:`tokens` turns it into per-location
+    features plus 2D position features (B, h * w, dim)."""
 
     def __init__(self, backbone: str, dim: int) -> None:
         super().__init__()
-        self.backbone = SmallCNN(dim) if backbone == "small_cnn" else _resnet18()
+        self.backbone = _backbone(backbone, dim)
         self.proj = nn.Conv2d(self.backbone.out_channels, dim, kernel_size=1)
         self.dim = dim
         self._pos: dict[tuple[int, int], Tensor] = {}
 
     def forward(self, images: Tensor) -> Tensor:
-        feats = self.proj(self.backbone(images))
-        height, width = feats.shape[-2:]
+        return self.proj(self.backbone(images))
+
+    def tokens(self, feature_map: Tensor) -> Tensor:
+        height, width = feature_map.shape[-2:]
         pos = self._pos.get((height, width))
-        if pos is None or pos.device != feats.device:
-            pos = sinusoidal_2d(height, width, self.dim).to(feats.device)
+        if pos is None or pos.device != feature_map.device:
+            pos = sinusoidal_2d(height, width, self.dim).to(feature_map.device)
             self._pos[(height, width)] = pos
-        return feats.flatten(2).transpose(1, 2) + pos.to(feats.dtype)
+        return feature_map.flatten(2).transpose(1, 2) + pos.to(feature_map.dtype)
 
 
 class StateEncoder(nn.Module):
@@ -151,24 +180,59 @@ class TokenAggregator(nn.Module):
         return self.norm2(tokens + self.ffn(tokens))
 
 
-class EmbodimentTokenizer(nn.Module):
-    """``A_e``: one-query cross-attention over the dreaming sources' features (each plus its learned source
-    embedding ``r_m``) -> one embodiment latent (B, dim)."""
+DREAM_IMAGE_GRID = (4, 4)  # the image feature map is average-pooled to this grid before A_e reads it
 
-    def __init__(self, sources: list[str], dim: int, n_heads: int, dropout: float) -> None:
+
+class EmbodimentTokenizer(nn.Module):
+    """``A_e``: maps the dreaming sources' encoded features directly to one embodiment latent (B, dim), with no
+    pooling over output tokens and no normalisation of the latent.
+
+    Each source is flattened with its position kept (the image feature map pooled to :data:`DREAM_IMAGE_GRID`, a
+    joint slot's per-dimension features with invalid dimensions zeroed) and projected by its own linear map, whose
+    per-position weights play the role of the positional features ``r_m``; the projections are summed and an MLP
+    gives the latent. A source with no valid dimension contributes nothing.
+    """
+
+    def __init__(self, source_sizes: dict[str, int], dim: int) -> None:
         super().__init__()
-        self.sources = list(sources)
-        self.source_embedding = nn.Parameter(torch.randn(len(sources), dim) * 0.02)
-        self.aggregator = TokenAggregator(dim, 1, n_heads, dropout)
+        self.sources = list(source_sizes)
+        self.proj = nn.ModuleDict({source: nn.Linear(size * dim, 2 * dim) for source, size in source_sizes.items()})
+        self.out = nn.Sequential(nn.GELU(), nn.Linear(2 * dim, dim))
 
     def forward(self, features: dict[str, tuple[Tensor, Tensor]]) -> Tensor:
-        """``features``: source -> ((B, L, dim) features, (B, L) bool valid); image features are always valid."""
-        seqs, valid = [], []
-        for i, source in enumerate(self.sources):
-            feats, ok = features[source]
-            seqs.append(feats + self.source_embedding[i])
-            valid.append(ok)
-        return self.aggregator(torch.cat(seqs, 1), ~torch.cat(valid, 1))[:, 0]
+        """``features``: source -> ``(feature map (B, dim, h, w), None)`` for the image, ``((B, size, dim) features,
+        (B, size) bool valid)`` for a joint slot."""
+        total = None
+        for source in self.sources:
+            feats, valid = features[source]
+            if source == DREAM_IMAGE_SOURCE:
+                flat = F.adaptive_avg_pool2d(feats, DREAM_IMAGE_GRID).flatten(1)
+            else:
+                flat = (feats * valid.unsqueeze(-1)).flatten(1)
+            projected = self.proj[source](flat)
+            total = projected if total is None else total + projected
+        return self.out(total)
+
+
+class LatentCenter(nn.Module):
+    """A running mean of the teacher's latents (momentum ``m``), subtracted from the dreaming targets."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("initialised", torch.zeros((), dtype=torch.bool))
+
+    @torch.no_grad()
+    def update(self, latents: Tensor, momentum: float) -> None:
+        """Move toward the mean of ``latents`` (N, dim); the first call takes it."""
+        if latents.shape[0] == 0:
+            return
+        batch_mean = latents.mean(0)
+        if bool(self.initialised):
+            self.mean.mul_(momentum).add_(batch_mean, alpha=1.0 - momentum)
+        else:
+            self.mean.copy_(batch_mean)
+            self.initialised.fill_(True)
 
 
 def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
@@ -213,10 +277,15 @@ class EmbodimentModules(nn.Module):
         self.state_aggregators = nn.ModuleDict(
             {slot: TokenAggregator(d, config.n_state_tokens, heads, drop) for slot in self.state_slots}
         )
-        use_latent = config.embodiment_token or (config.dreaming and config.dream_target == "latent")
-        self.embodiment_tokenizer = (
-            EmbodimentTokenizer(self.dream_sources, d, heads, drop) if use_latent and self.dream_sources else None
-        )
+        # Latent dreaming requires the token (the config checks it): A_e is trained through it.
+        use_latent = config.embodiment_token
+        source_sizes = {
+            source: math.prod(DREAM_IMAGE_GRID) if source == DREAM_IMAGE_SOURCE else self.state_slots[source]
+            for source in self.dream_sources
+        }
+        self.embodiment_tokenizer = EmbodimentTokenizer(source_sizes, d) if use_latent and self.dream_sources else None
+        # The latent enters the trunk as a token, at the scale of the other (layer-normed) tokens.
+        self.embodiment_token_norm = nn.LayerNorm(d) if self.embodiment_tokenizer is not None else None
         trunk_out = config.n_output_tokens * d
         self.action_experts = nn.ModuleDict(
             {
@@ -251,17 +320,17 @@ class EmbodimentModules(nn.Module):
 def _encode_dream_sources(
     encoders: nn.ModuleDict,
     sources: list[str],
-    image_feats: Tensor | None,
+    image_map: Tensor | None,
     state: Tensor,
     mask: Tensor,
     state_slots: dict[str, int],
-) -> dict[str, tuple[Tensor, Tensor]]:
-    """Features of the dreaming sources for the teacher: image features (given) and the joint slots'
-    per-dimension features from ``encoders`` (slot -> encoder)."""
-    out: dict[str, tuple[Tensor, Tensor]] = {}
+) -> dict[str, tuple[Tensor, Tensor | None]]:
+    """Features of the dreaming sources for the teacher: the image feature map (given) and the joint slots'
+    per-dimension features from ``encoders`` (slot -> encoder) with their validity."""
+    out: dict[str, tuple[Tensor, Tensor | None]] = {}
     for source in sources:
         if source == DREAM_IMAGE_SOURCE:
-            out[source] = (image_feats, torch.ones(image_feats.shape[:2], dtype=torch.bool, device=state.device))
+            out[source] = (image_map, None)
             continue
         values, valid = _slot(state, mask, source, state_slots[source])
         out[source] = (encoders[source](values), valid)
@@ -356,6 +425,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
                     teacher = copy.deepcopy(modules.teacher_modules())
                     teacher.requires_grad_(False)
                     self.teachers[name] = teacher
+        self.dream_centers = nn.ModuleDict({name: LatentCenter(config.dim_model) for name in self.teachers})
+        # Per-embodiment loss weights balancing the training mixture (set from the training dataset's frame counts).
+        self.mixture_weights: dict[str, float] = {}
         if dataset_stats is not None:
             self.set_embodiment_stats(dataset_stats)
         self.reset()
@@ -383,6 +455,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
             )
         for name in names:
             self.embodiment_modules[name].normalizer.set_stats(dataset_stats, name)
+        self.mixture_weights = mixture_weights(
+            {name: frame_count(dataset_stats, name) for name in names}, self.config.mixture_balance
+        )
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: Any, *, dataset_stats: dict | None = None, **kwargs: Any):
@@ -448,10 +523,10 @@ class MXTPlusPolicy(PreTrainedPolicy):
         """Tokens (n, T, d) and their presence (n, T) bool for one embodiment's rows (normalised, masked state)."""
         mods = self.embodiment_modules[name]
         n, k = images.shape[0], self.n_tokens_per_slot
-        image_feats = mods.image_encoder(images)
-        tokens = [mods.image_aggregator(image_feats)]
+        image_map = mods.image_encoder(images)
+        tokens = [mods.image_aggregator(mods.image_encoder.tokens(image_map))]
         present = [torch.ones(n, tokens[0].shape[1], dtype=torch.bool, device=images.device)]
-        sources = {DREAM_IMAGE_SOURCE: (image_feats, present[0].new_ones(image_feats.shape[:2]))}
+        sources: dict[str, tuple[Tensor, Tensor | None]] = {DREAM_IMAGE_SOURCE: (image_map, None)}
         for slot in layout.STATE.slots:
             if slot.name not in mods.state_slots:
                 tokens.append(images.new_zeros(n, k, self.config.dim_model))
@@ -470,7 +545,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 tokens.append(images.new_zeros(n, 1, self.config.dim_model))
                 present.append(torch.zeros(n, 1, dtype=torch.bool, device=images.device))
             else:
-                tokens.append(mods.embodiment_tokenizer(sources).unsqueeze(1))
+                latent = mods.embodiment_tokenizer(sources)
+                tokens.append(mods.embodiment_token_norm(latent).unsqueeze(1))
                 present.append(torch.ones(n, 1, dtype=torch.bool, device=images.device))
         return torch.cat(tokens, 1), torch.cat(present, 1)
 
@@ -484,12 +560,15 @@ class MXTPlusPolicy(PreTrainedPolicy):
         return self.trunk(tokens, padding)
 
     def _normalised_inputs(self, name: str, batch: dict[str, Tensor], rows: Tensor | None) -> tuple[Tensor, ...]:
-        """Current-frame image, normalised masked state and state mask for one embodiment's rows."""
+        """Current-frame image (randomly shifted in training, see ``image_augmentation``), normalised masked state and
+        state mask for one embodiment's rows."""
         norm = self.embodiment_modules[name].normalizer
         if not bool(norm.has_stats):
             raise ValueError(f"{self.name} has no statistics for embodiment {name!r}: build it from its dataset")
         images = self._take(_current(batch[layout.IMAGE_KEY], 3), rows)
         images = images.float() / 255.0 if images.dtype == torch.uint8 else images
+        if self.training and self.config.image_augmentation == "random_shift":
+            images = random_shift(images, self.config.random_shift_pixels)
         mask = self._take(_current(batch[layout.STATE_MASK_KEY], 1), rows)
         state = self._take(_current(batch[layout.STATE_KEY], 1), rows)
         state = (state - norm.state_mean) / norm.state_std * mask
@@ -600,7 +679,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
         return valid
 
     def _dream_targets(self, name: str, batch: dict[str, Tensor], rows: Tensor | None) -> Tensor:
-        """Targets at every offset: EMA-teacher latents (n, K, d) or normalised future joint states (n, K, D)."""
+        """Targets at every offset: centred EMA-teacher latents (n, K, d) or normalised future joint states
+        (n, K, D). Latents are centred by the running centre (0 before the first training step), which the
+        teacher's raw latents of the unpadded offsets then move, in training."""
         mods = self.embodiment_modules[name]
         norm = mods.normalizer
         state = self._take(batch[layout.STATE_KEY][:, 1:], rows)
@@ -612,46 +693,80 @@ class MXTPlusPolicy(PreTrainedPolicy):
             return torch.cat(parts, -1)
         teacher = self.teachers[name]
         with torch.no_grad():
-            image_feats = None
+            image_map = None
             if DREAM_IMAGE_SOURCE in mods.dream_sources:
                 images = self._take(batch[layout.IMAGE_KEY][:, 1:], rows).flatten(0, 1)
                 images = images.float() / 255.0 if images.dtype == torch.uint8 else images
-                image_feats = teacher["image_encoder"](images)
+                image_map = teacher["image_encoder"](images)
             flat_state, flat_mask = state.flatten(0, 1), mask.flatten(0, 1)
             sources = _encode_dream_sources(
-                teacher, mods.dream_sources, image_feats, flat_state, flat_mask, mods.state_slots
+                teacher, mods.dream_sources, image_map, flat_state, flat_mask, mods.state_slots
             )
-            return teacher["embodiment_tokenizer"](sources).view(n, k, -1)
+            latents = teacher["embodiment_tokenizer"](sources).view(n, k, -1)
+            center = self.dream_centers[name]
+            targets = latents - center.mean
+            if self.training:
+                center.update(latents[~self._dream_pad(batch, rows)], self.config.dream_center_momentum)
+            return targets
 
-    def _dream_loss(self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None) -> tuple:
-        """Per-sample dreaming loss (mean over valid offsets) and which samples have a valid offset."""
+    def _dream_pad(self, batch: dict[str, Tensor], rows: Tensor | None) -> Tensor:
+        """(n, K) bool: dream offsets past the episode end."""
+        pad = self._take(batch[STATE_PAD_KEY][:, 1:], rows)
+        if IMAGE_PAD_KEY in batch:
+            pad = pad | self._take(batch[IMAGE_PAD_KEY][:, 1:], rows)
+        return pad
+
+    def _dream_loss(self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None) -> DreamLoss:
+        """Per-sample dreaming loss (mean over valid offsets), which samples have a valid offset, and diagnostics."""
         mods = self.embodiment_modules[name]
         target = self._dream_targets(name, batch, rows)
         n, k = target.shape[:2]
         pred = mods.dream_expert(hidden.flatten(1)).view(n, k, -1)
-        pad = self._take(batch[STATE_PAD_KEY][:, 1:], rows)
-        if IMAGE_PAD_KEY in batch:
-            pad = pad | self._take(batch[IMAGE_PAD_KEY][:, 1:], rows)
-        valid = ~pad
+        valid = ~self._dream_pad(batch, rows)
         if self.config.dream_target == "latent":
-            cos = F.cosine_similarity(pred, target, dim=-1)
-            magnitude = F.smooth_l1_loss(pred.norm(dim=-1), target.norm(dim=-1), reduction="none")
-            per_offset = 1.0 - cos + self.config.dream_beta * magnitude
+            per_offset = self._latent_loss(pred, target)
+            with torch.no_grad():
+                constant = self._latent_loss(_constant_latent(target[valid]).expand_as(target), target)
         else:
             mask = self._take(batch[layout.STATE_MASK_KEY][:, 1:], rows)
-            dims = torch.cat([_slot(mask, mask, s, mods.state_slots[s])[1] for s in mods.dream_state_slots()], -1).to(
-                pred.dtype
-            )
-            err = F.smooth_l1_loss(pred, target, reduction="none") * dims
-            per_offset = err.sum(-1) / dims.sum(-1).clamp_min(1.0)
+            dims = torch.cat([_slot(mask, mask, s, mods.state_slots[s])[1] for s in mods.dream_state_slots()], -1)
+            dims = dims.to(pred.dtype)
+            per_offset = _masked_smooth_l1(pred, target, dims)
+            with torch.no_grad():
+                mean = (target * dims)[valid].sum(0) / dims[valid].sum(0).clamp_min(1.0)
+                constant = _masked_smooth_l1(mean.expand_as(target), target, dims)
             valid = valid & (dims.sum(-1) > 0)
         count = valid.sum(1)
         per_sample = (per_offset * valid).sum(1) / count.clamp_min(1)
-        return per_sample, count > 0
+        constant_sample = (constant * valid).sum(1) / count.clamp_min(1)
+        return DreamLoss(per_sample, count > 0, constant_sample, _mean_pairwise_cosine(target[valid]))
+
+    def _latent_loss(self, pred: Tensor, target: Tensor) -> Tensor:
+        """Eq. 6 per offset: 1 - cos + beta * smooth-L1 of the norms."""
+        cos = F.cosine_similarity(pred, target, dim=-1)
+        magnitude = F.smooth_l1_loss(pred.norm(dim=-1), target.norm(dim=-1), reduction="none")
+        return 1.0 - cos + self.config.dream_beta * magnitude
+
+    def _action_loss(self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None, valid: Tensor):
+        """Per-sample action loss: the weighted mean, over the action slots valid in the sample, of each slot's masked
+        L1; and which samples have any valid action target."""
+        total = weights = None
+        for slot, (losses, ok) in self._action_losses(name, hidden, batch, rows, valid).items():
+            weight = self._loss_weight(name, slot) * ok.to(losses.dtype)
+            total = weight * losses if total is None else total + weight * losses
+            weights = weight if weights is None else weights + weight
+        return total / weights.clamp_min(1e-12), weights > 0
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """Training loss: sum over embodiments of weighted per-slot action losses plus weighted dreaming losses
-        (Eq. 16); ``reduction="none"`` gives per-sample losses instead. Logs the unweighted sums. The action loss
+        """Training loss (Eq. 16 with the weighting of docs/mxt_plus.md): the mixture-weighted mean over samples of
+        each sample's action loss (the mean over its valid action slots), plus the mixture-weighted mean over the
+        samples with a valid dream offset of ``dream_loss_weight`` times their dreaming loss.
+        ``reduction="none"`` returns each sample's action loss plus its weighted dreaming loss.
+
+        Logs ``action_loss`` and ``dream_loss`` (those two means, the latter unweighted by ``dream_loss_weight``),
+        and for dreaming ``dream_vs_constant`` (the dreaming loss over that of the best constant prediction of the
+        batch's targets: below 1 when the dreams carry information about the sample) and ``dream_target_cos`` (the
+        mean pairwise cosine of the batch's targets: near 1 when the targets collapse to one vector). The action loss
         is masked per chunk step with the action masks of the chunk's frames when the policy was built with its
         dataset (``dataset_meta``), else with the current frame's mask (see :meth:`_target_valid`)."""
         if self.config.dreaming and batch[layout.STATE_KEY].ndim != 3:
@@ -661,37 +776,91 @@ class MXTPlusPolicy(PreTrainedPolicy):
             )
         hidden, groups = self._encode_batch(batch)
         target_valid = self._target_valid(batch)
-        batch_size = hidden.shape[0]
-        per_sample = hidden.new_zeros(batch_size)
-        action_total = hidden.new_zeros(())
-        dream_total = hidden.new_zeros(())
-        weighted_dream = hidden.new_zeros(())
+        zeros = hidden.new_zeros(hidden.shape[0])
+        per = {key: zeros for key in ("action", "action_ok", "weight", "dream", "dream_ok", "dream_weight", "const")}
+        target_cos = []
         for name, rows in groups:
             group_hidden = self._take(hidden, rows)
-            group_sample = group_hidden.new_zeros(group_hidden.shape[0])
-            for slot, (losses, ok) in self._action_losses(name, group_hidden, batch, rows, target_valid).items():
-                weight = self._loss_weight(name, slot)
-                action_total = action_total + weight * _masked_mean(losses, ok)
-                group_sample = group_sample + weight * losses * ok
+            losses, ok = self._action_loss(name, group_hidden, batch, rows, target_valid)
+            weight = self.mixture_weights.get(name, 1.0) * self.config.embodiment_loss_weights.get(name, 1.0)
+            group = {"action": losses, "action_ok": ok.to(losses.dtype), "weight": torch.full_like(losses, weight)}
             if self.config.dreaming and self.embodiment_modules[name].dream_expert is not None:
-                losses, ok = self._dream_loss(name, group_hidden, batch, rows)
-                weight = self.config.dream_loss_weights.get(name, self.config.dream_loss_weight)
-                dream = _masked_mean(losses, ok)
-                dream_total = dream_total + dream
-                weighted_dream = weighted_dream + weight * dream
-                group_sample = group_sample + weight * losses * ok
-            per_sample = group_sample if rows is None else per_sample.index_copy(0, rows, group_sample)
-        loss = action_total + weighted_dream
-        info = {"action_loss": action_total.item()}
+                dreamt = self._dream_loss(name, group_hidden, batch, rows)
+                dream_weight = self.config.dream_loss_weights.get(name, self.config.dream_loss_weight)
+                group |= {
+                    "dream": dreamt.per_sample,
+                    "dream_ok": dreamt.ok.to(losses.dtype),
+                    "dream_weight": torch.full_like(losses, dream_weight),
+                    "const": dreamt.constant,
+                }
+                target_cos.append(dreamt.target_cos)
+            for key, values in group.items():
+                per[key] = _scatter(per[key], rows, values)
+        action_loss = _weighted_mean(per["action"], per["action_ok"] * per["weight"])
+        dream_weights = per["dream_ok"] * per["weight"]
+        loss = action_loss + _weighted_mean(per["dream_weight"] * per["dream"], dream_weights)
+        info = {"action_loss": action_loss.item()}
         if self.config.dreaming:
-            info["dream_loss"] = dream_total.item()
+            dream_loss = _weighted_mean(per["dream"], dream_weights)
+            info["dream_loss"] = dream_loss.item()
+            info["dream_vs_constant"] = (
+                dream_loss / _weighted_mean(per["const"], dream_weights).clamp_min(1e-12)
+            ).item()
+            if target_cos:
+                info["dream_target_cos"] = torch.stack(target_cos).nanmean().item()
         if reduction == "none":
-            return per_sample, info
+            return per["action"] * per["action_ok"] + per["dream_weight"] * per["dream"] * per["dream_ok"], info
         return loss, info
 
 
-def _masked_mean(values: Tensor, ok: Tensor) -> Tensor:
-    return (values * ok).sum() / ok.sum().clamp_min(1)
+class DreamLoss(NamedTuple):
+    """Per-sample dreaming losses of one embodiment's rows, which rows have a valid offset, the per-sample loss of
+    the best constant prediction, and the mean pairwise cosine of the targets."""
+
+    per_sample: Tensor
+    ok: Tensor
+    constant: Tensor
+    target_cos: Tensor
+
+
+def _scatter(into: Tensor, rows: Tensor | None, values: Tensor) -> Tensor:
+    return values if rows is None else into.index_copy(0, rows, values)
+
+
+def _weighted_mean(values: Tensor, weight: Tensor) -> Tensor:
+    return (values * weight).sum() / weight.sum().clamp_min(1e-12)
+
+
+def _masked_smooth_l1(pred: Tensor, target: Tensor, dims: Tensor) -> Tensor:
+    """Smooth-L1 over the valid dimensions ``dims`` (0/1) of the last axis, averaged over them."""
+    err = F.smooth_l1_loss(pred, target, reduction="none") * dims
+    return err.sum(-1) / dims.sum(-1).clamp_min(1.0)
+
+
+def _constant_latent(targets: Tensor) -> Tensor:
+    """The best constant prediction of latent targets (N, d) under Eq. 6: their mean direction at their mean norm."""
+    if targets.shape[0] == 0:
+        return targets.new_zeros(targets.shape[-1])
+    direction = F.normalize(F.normalize(targets, dim=-1).mean(0), dim=0)
+    return direction * targets.norm(dim=-1).mean()
+
+
+def _mean_pairwise_cosine(targets: Tensor) -> Tensor:
+    """Mean cosine between distinct targets (N, d); NaN with fewer than two."""
+    n = targets.shape[0]
+    if n < 2:
+        return targets.new_tensor(float("nan"))
+    unit = F.normalize(targets.flatten(1).float(), dim=-1)
+    total = unit.sum(0)
+    return ((total @ total - n) / (n * (n - 1))).to(targets.dtype)
+
+
+def mixture_weights(frames: dict[str, int], balance: float) -> dict[str, float]:
+    """Per-embodiment sample weights proportional to ``frames_e ** -balance``, averaging 1 over all frames: 0 keeps
+    LeRobot's frame-uniform mixture, 1 makes every embodiment weigh alike whatever its number of frames."""
+    raw = {name: max(count, 1) ** -balance for name, count in frames.items()}
+    mean = sum(raw[name] * count for name, count in frames.items()) / max(sum(frames.values()), 1)
+    return {name: weight / mean for name, weight in raw.items()}
 
 
 class MXTPolicy(MXTPlusPolicy):

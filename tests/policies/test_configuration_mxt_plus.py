@@ -51,6 +51,12 @@ def test_dreaming_loads_future_observations_and_mxt_does_not():
         ("mxt_plus", {"embodiments": ["spot"]}, "not in the registry"),
         ("mxt_plus", {"n_action_steps": 40}, "exceeds chunk_size"),
         ("mxt_plus", {"temporal_ensemble_coeff": 0.01}, "n_action_steps=1"),
+        ("mxt_plus", {"embodiment_token": False}, "latent dreaming needs embodiment_token=true"),
+        ("mxt_plus", {"image_augmentation": "mixup"}, "image_augmentation"),
+        ("mxt_plus", {"random_shift_pixels": -1}, "random_shift_pixels"),
+        ("mxt_plus", {"mixture_balance": 1.5}, "mixture_balance"),
+        ("mxt_plus", {"embodiment_loss_weights": {"spot": 1.0}}, "embodiment_loss_weights"),
+        ("mxt_plus", {"dream_center_momentum": 1.0}, "dream_center_momentum"),
     ],
 )
 def test_bad_settings_fail_with_a_message(policy_type, overrides, message):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import itertools
 
 import numpy as np
@@ -93,10 +94,15 @@ def test_training_losses_are_per_sample_independent(two_embodiment_dataset):
     sample do not move when the other samples change."""
     policy = build_policy(two_embodiment_dataset).train()
     batch = _mixed_batch(policy, two_embodiment_dataset)
+    # Both calls start from the same state: the dreaming centre (moved by each training call) and the random shifts.
+    centers = copy.deepcopy(policy.dream_centers.state_dict())
+    torch.manual_seed(1)
     losses, _ = policy.forward(batch, reduction="none")
     perturbed = {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}
     for key in (layout.STATE_KEY, layout.ACTION_KEY):
         perturbed[key][1:] += torch.randn_like(perturbed[key][1:])
+    policy.dream_centers.load_state_dict(centers)
+    torch.manual_seed(1)
     perturbed_losses, _ = policy.forward(perturbed, reduction="none")
     torch.testing.assert_close(perturbed_losses[0], losses[0], atol=ATOL, rtol=0)
     assert not torch.allclose(perturbed_losses[1:], losses[1:])
@@ -167,15 +173,92 @@ def test_training_lowers_action_and_dream_losses(two_embodiment_dataset):
         loss.backward()
         optimizer.step()
         policy.update()
-        history.append((info["action_loss"], info["dream_loss"]))
+        history.append((info["action_loss"], info["dream_loss"], info["dream_vs_constant"], info["dream_target_cos"]))
     history = np.array(history)
     first, last = history[:5].mean(0), history[-5:].mean(0)
     assert last[0] < 0.75 * first[0], f"action loss {first[0]:.3f} -> {last[0]:.3f}"
     assert last[1] < 0.7 * first[1], f"dream loss {first[1]:.3f} -> {last[1]:.3f}"
+    # The dreams beat the best constant prediction of the targets, and the targets of different frames differ.
+    assert last[2] < 0.9, f"dream loss / constant predictor's: {first[2]:.3f} -> {last[2]:.3f}"
+    assert history[:, 3].max() < 0.9, f"targets' mean pairwise cosine up to {history[:, 3].max():.3f}"
+
+
+def test_dreaming_targets_are_centred_by_the_running_teacher_mean(two_embodiment_dataset):
+    """The targets are the teacher's latents minus a running centre that training steps move toward their mean;
+    their norms are not all alike (the latent is not layer-normed)."""
+    policy = build_policy(two_embodiment_dataset).train()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    rows = (_ids(batch) == 3).nonzero().squeeze(1)
+    center = policy.dream_centers["xarm7"]
+    assert not bool(center.initialised)
+    raw = policy._dream_targets("xarm7", batch, rows)  # centre 0 before the first step: raw latents
+    valid = ~policy._dream_pad(batch, rows)
+    torch.testing.assert_close(center.mean, raw[valid].mean(0), atol=ATOL, rtol=0)
+    norms = raw[valid].norm(dim=-1)
+    assert norms.std() > 1e-3 * norms.mean()
+    second = policy._dream_targets("xarm7", batch, rows)
+    torch.testing.assert_close(second, raw - raw[valid].mean(0), atol=ATOL, rtol=0)
+    momentum = policy.config.dream_center_momentum
+    torch.testing.assert_close(center.mean, raw[valid].mean(0), atol=ATOL, rtol=0)  # same batch: same mean
+    policy.eval()
+    policy._dream_targets("xarm7", {**batch, layout.STATE_KEY: batch[layout.STATE_KEY] + 1.0}, rows)
+    torch.testing.assert_close(center.mean, raw[valid].mean(0), atol=ATOL, rtol=0)  # evaluation does not move it
+    assert 0.0 < momentum < 1.0
+
+
+def test_random_shift_crops_each_image_at_its_own_integer_offset():
+    from lerobot_egox.policies.modeling_mxt_plus import random_shift
+
+    pixels, size = 4, 12
+    images = torch.arange(64 * 3 * size * size, dtype=torch.float32).view(64, 3, size, size)
+    torch.manual_seed(0)
+    shifted = random_shift(images, pixels)
+    padded = torch.nn.functional.pad(images, (pixels,) * 4, mode="replicate")
+    offsets = set()
+    for i in range(images.shape[0]):
+        matches = [
+            (dy, dx)
+            for dy in range(2 * pixels + 1)
+            for dx in range(2 * pixels + 1)
+            if torch.equal(shifted[i], padded[i, :, dy : dy + size, dx : dx + size])
+        ]
+        assert len(matches) == 1
+        offsets.add(matches[0])
+    assert len(offsets) > 20, "offsets are drawn per sample"
+    assert torch.equal(random_shift(images, 0), images)
+
+
+def test_images_are_shifted_in_training_only(two_embodiment_dataset):
+    shifted = build_policy(two_embodiment_dataset)
+    plain = build_policy(two_embodiment_dataset, image_augmentation="none")
+    plain.load_state_dict(shifted.state_dict())
+    batch = _mixed_batch(shifted, two_embodiment_dataset)
+    seen = []
+    for policy in (shifted, plain):
+        hook = policy.embodiment_modules["xarm7"].image_encoder.register_forward_pre_hook(
+            lambda _, args: seen.append(args[0])
+        )
+        policy.train().forward(batch)
+        hook.remove()
+    rows = _ids(batch) == 3
+    current = batch[layout.IMAGE_KEY][rows, 0]
+    assert not torch.equal(seen[0], current) and torch.equal(seen[1], current)
+    torch.testing.assert_close(shifted.predict_action_chunk(batch), plain.predict_action_chunk(batch), atol=0, rtol=0)
+
+
+@pytest.mark.parametrize(("preset", "grid"), [("small", (6, 6)), ("medium", (12, 12)), ("paper", (6, 6))])
+def test_presets_give_a_fine_enough_image_grid_at_96x96(preset, grid):
+    from lerobot_egox.policies.configuration_mxt_plus import PRESETS
+    from lerobot_egox.policies.modeling_mxt_plus import ImageEncoder
+
+    encoder = ImageEncoder(PRESETS[preset]["image_backbone"], int(PRESETS[preset]["dim_model"]))
+    assert tuple(encoder(torch.zeros(1, 3, 96, 96)).shape[-2:]) == grid
+    assert PRESETS[preset]["n_image_tokens"] < grid[0] * grid[1]
 
 
 def test_dream_loss_is_masked_past_the_episode_end(two_embodiment_dataset):
-    policy = build_policy(two_embodiment_dataset).train()
+    # Evaluation mode: losses without random shifts and without moving the dreaming centre between calls.
+    policy = build_policy(two_embodiment_dataset).eval()
     batch = _mixed_batch(policy, two_embodiment_dataset)
     pad_keys = [f"{layout.STATE_KEY}_is_pad", f"{layout.IMAGE_KEY}_is_pad"]
     assert all(batch[key].shape == (batch[layout.STATE_KEY].shape[0], 3) for key in pad_keys)
@@ -234,7 +317,9 @@ def test_select_action_runs_no_dream_module_and_matches_mxt(two_embodiment_datas
     mxt = build_policy(two_embodiment_dataset, "mxt").eval()
     assert isinstance(mxt, MXTPolicy) and not mxt.config.dreaming
     missing, unexpected = mxt.load_state_dict(plus.state_dict(), strict=False)
-    assert not missing and all(k.startswith("teachers.") or ".dream_expert." in k for k in unexpected)
+    assert not missing and all(
+        k.startswith(("teachers.", "dream_centers.")) or ".dream_expert." in k for k in unexpected
+    )
     mxt.reset()
     torch.testing.assert_close(mxt.select_action(batch), action, atol=ATOL, rtol=0)
 
@@ -289,7 +374,7 @@ def test_finetune_from_pretrained_keeps_known_weights_and_takes_new_stats(
     assert tuned.config.embodiments == ["g1", "xarm7", "z1"]
     reference = pretrained.state_dict()
     for key, value in tuned.state_dict().items():
-        if key.startswith(("embodiment_modules.z1.", "teachers.z1.")) or ".normalizer." in key:
+        if key.startswith(("embodiment_modules.z1.", "teachers.z1.", "dream_centers.z1.")) or ".normalizer." in key:
             continue
         assert torch.equal(value, reference[key]), key
     for name in ("z1", "xarm7"):
@@ -375,15 +460,200 @@ def test_a_merged_dataset_gives_each_embodiment_its_own_statistics(tmp_path):
     assert torch.isfinite(loss) and info["dream_loss"] > 0
 
 
-def test_loss_weights_per_action_slot_and_per_embodiment_dreaming(two_embodiment_dataset):
-    policy = build_policy(two_embodiment_dataset).train()
+def _sample_weights(policy, batch) -> torch.Tensor:
+    names = [{1: "g1", 3: "xarm7"}[int(i)] for i in _ids(batch)]
+    extra = policy.config.embodiment_loss_weights
+    return torch.tensor([policy.mixture_weights[name] * extra.get(name, 1.0) for name in names])
+
+
+def test_loss_is_the_mixture_weighted_mean_of_per_sample_losses(two_embodiment_dataset):
+    # Evaluation mode: the same losses at every call (no random shift, no move of the dreaming centre).
+    policy = build_policy(
+        two_embodiment_dataset, dream_loss_weights={"g1": 0.0, "xarm7": 0.0}, embodiment_loss_weights={"g1": 3.0}
+    ).eval()
     batch = _mixed_batch(policy, two_embodiment_dataset)
-    loss, info = policy.forward(batch)
-    assert loss.item() == pytest.approx(info["action_loss"] + 0.5 * info["dream_loss"], rel=1e-5)
-    policy.config.dream_loss_weights = {"g1": 0.0, "xarm7": 0.0}
-    loss, info = policy.forward(batch)
-    assert loss.item() == pytest.approx(info["action_loss"], rel=1e-6) and info["dream_loss"] > 0
-    policy.config.action_loss_weights = {"right_ee_pose": 0.0, "xarm7.right_ee_keypoints": 0.0}
-    weighted = policy.forward(batch)[1]["action_loss"]
-    policy.config.action_loss_weights = {"right_ee_pose": 0.0, "right_ee_keypoints": 0.0}
-    assert policy.forward(batch)[1]["action_loss"] < weighted  # g1's right keypoints now weigh 0 too
+    per_sample, info = policy.forward(batch, reduction="none")
+    weights = _sample_weights(policy, batch)
+    assert not torch.allclose(weights, weights[:1].expand_as(weights)), "the mixture weights must differ here"
+    loss, _ = policy.forward(batch)
+    assert loss.item() == pytest.approx(((per_sample * weights).sum() / weights.sum()).item(), rel=1e-5)
+    # Without dreaming in the loss, the loss is the logged action loss.
+    assert loss.item() == pytest.approx(info["action_loss"], rel=1e-5) and info["dream_loss"] > 0
+    policy.config.dream_loss_weights = {}
+    with_dreams = policy.forward(batch, reduction="none")[0]
+    assert torch.all(with_dreams >= per_sample) and not torch.allclose(with_dreams, per_sample)
+
+
+def test_a_samples_action_loss_is_the_mean_over_its_slots(two_embodiment_dataset):
+    """Scaling every slot's weight leaves the loss unchanged (its scale does not grow with the number of slots);
+    zeroing one slot's weight gives the mean over the other slots."""
+    policy = build_policy(two_embodiment_dataset, dream_loss_weights={"g1": 0.0, "xarm7": 0.0}).eval()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    reference = policy.forward(batch, reduction="none")[0]
+    slots = set(get_embodiment("g1").slot_sizes(layout.ACTION_KEY)) | set(
+        get_embodiment("xarm7").slot_sizes(layout.ACTION_KEY)
+    )
+    policy.config.action_loss_weights = dict.fromkeys(slots, 3.0)
+    torch.testing.assert_close(policy.forward(batch, reduction="none")[0], reference, atol=ATOL, rtol=1e-5)
+    # One sample, one slot weighed out: the loss is the mean of the remaining slots' losses.
+    xarm = int((_ids(batch) == 3).nonzero()[0])
+    hidden, _ = policy._encode_batch(batch)
+    valid = policy._target_valid(batch)
+    rows = (_ids(batch) == 3).nonzero().squeeze(1)
+    per_slot = policy._action_losses("xarm7", hidden[rows], batch, rows, valid)
+    row = int((rows == xarm).nonzero())
+    policy.config.action_loss_weights = {"xarm7.right_ee_keypoints": 0.0}
+    expected = per_slot["right_ee_pose"][0][row]
+    assert policy.forward(batch, reduction="none")[0][xarm].item() == pytest.approx(expected.item(), rel=1e-5)
+    policy.config.action_loss_weights = {}
+    expected = (per_slot["right_ee_pose"][0][row] + per_slot["right_ee_keypoints"][0][row]) / 2
+    assert reference[xarm].item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_mixture_weights_make_embodiments_weigh_alike():
+    from lerobot_egox.policies.modeling_mxt_plus import mixture_weights
+
+    frames = {"xarm7": 100, "human": 900}
+    balanced = mixture_weights(frames, 1.0)
+    totals = {name: balanced[name] * count for name, count in frames.items()}
+    assert totals["xarm7"] == pytest.approx(totals["human"])
+    assert sum(totals.values()) == pytest.approx(sum(frames.values()))  # weights average 1 over frames
+    assert mixture_weights(frames, 0.0) == {"xarm7": 1.0, "human": 1.0}
+    half = mixture_weights(frames, 0.5)
+    assert balanced["xarm7"] > half["xarm7"] > 1.0 > half["human"] > balanced["human"]
+
+
+def test_policy_takes_its_mixture_weights_from_the_dataset_frame_counts(two_embodiment_dataset):
+    from lerobot_egox.statistics import frame_count
+
+    policy = build_policy(two_embodiment_dataset)
+    stats = dataset_meta(two_embodiment_dataset).stats
+    for name in ("g1", "xarm7"):
+        assert policy.mixture_weights[name] * frame_count(stats, name) == pytest.approx(
+            sum(frame_count(stats, n) for n in ("g1", "xarm7")) / 2
+        )
+    assert build_policy(two_embodiment_dataset, mixture_balance=0.0).mixture_weights == {"g1": 1.0, "xarm7": 1.0}
+
+
+def test_loss_weights_per_embodiment(two_embodiment_dataset):
+    policy = build_policy(two_embodiment_dataset, embodiment_loss_weights={"g1": 0.0}).eval()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    xarm = (_ids(batch) == 3).nonzero().squeeze(1)
+    torch.testing.assert_close(policy.forward(batch)[0], policy.forward(_rows(batch, xarm))[0], atol=ATOL, rtol=1e-5)
+
+
+def _masked_xarm_inputs(policy, batch):
+    """xArm7 rows of a batch with two right-EE-pose dimensions and the whole ee_joints slot masked, as the policy
+    sees them (normalised, masked), plus the kept dimension indices of the right EE pose."""
+    rows = (_ids(batch) == 3).nonzero().squeeze(1)
+    masked = {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}
+    pose = _slot_dims("right_ee_pose", "xarm7")
+    masked[layout.STATE_MASK_KEY][:, :, pose.start + 1] = 0.0
+    masked[layout.STATE_MASK_KEY][:, :, pose.start + 4] = 0.0
+    masked[layout.STATE_MASK_KEY][:, :, _slot_dims("ee_joints", "xarm7")] = 0.0
+    keep = [i for i in range(pose.stop - pose.start) if i not in (1, 4)]
+    return policy._normalised_inputs("xarm7", masked, rows), keep
+
+
+def test_masked_state_dimensions_act_as_if_physically_removed(policy, batch):
+    """The state tokenizer's attention over a slot's dimensions equals the attention over only the valid ones: it
+    goes red if the boolean key-padding mask is dropped or passed as a 0/1 float (which attention adds to the
+    logits, the MXT bug), even though masked values are zeroed before encoding."""
+    (images, state, mask), keep = _masked_xarm_inputs(policy, batch)
+    mods = policy.embodiment_modules["xarm7"]
+    tokens, present = policy._tokenize("xarm7", images, state, mask)
+    slot_index = [s.name for s in layout.STATE.slots].index("right_ee_pose")
+    start = policy.config.n_image_tokens + slot_index * policy.n_tokens_per_slot
+    got = tokens[:, start : start + policy.n_tokens_per_slot]
+    values = state[:, _slot_dims("right_ee_pose", "xarm7")]
+    encoder, aggregator = mods.state_encoders["right_ee_pose"], mods.state_aggregators["right_ee_pose"]
+    removed = aggregator(encoder(values)[:, keep])
+    torch.testing.assert_close(got, removed, atol=ATOL, rtol=0)
+    assert present[:, start : start + policy.n_tokens_per_slot].all()
+
+
+def test_absent_tokens_act_as_if_physically_removed_from_the_trunk(policy, batch):
+    """The trunk output with absent tokens masked equals the trunk run on the present tokens only (each with its
+    own position embedding): red if the encoder's or decoder's padding mask is dropped or made a float."""
+    (images, state, mask), _ = _masked_xarm_inputs(policy, batch)
+    tokens, present = policy._tokenize("xarm7", images, state, mask)
+    assert not present.all(), "the masked ee_joints slot and the slots xArm7 lacks must be absent"
+    hidden = policy._trunk(tokens, present)
+    trunk = policy.trunk
+    for row in range(tokens.shape[0]):
+        keep = present[row]
+        memory = trunk.encoder((tokens[row] + trunk.token_pos)[keep].unsqueeze(0))
+        removed = trunk.decoder(trunk.output_queries.unsqueeze(0), memory)
+        torch.testing.assert_close(hidden[row : row + 1], removed, atol=ATOL, rtol=0)
+
+
+def test_embodiment_latent_ignores_masked_joint_dimensions(policy, batch):
+    """A_e reads a joint slot's features only at valid dimensions: garbage features at masked ones change
+    nothing, at valid ones they do."""
+    (images, state, _), _ = _masked_xarm_inputs(policy, batch)
+    mods = policy.embodiment_modules["xarm7"]
+    image_map = mods.image_encoder(images)
+    joints = _slot_dims("robot_joints", "xarm7")
+    values = state[:, joints]
+    valid = torch.ones_like(values, dtype=torch.bool)
+    valid[:, 2] = False
+    feats = mods.state_encoders["robot_joints"](values)
+    sources = {"image": (image_map, None), "robot_joints": (feats, valid)}
+    sources["ee_joints"] = (
+        mods.state_encoders["ee_joints"](state[:, _slot_dims("ee_joints", "xarm7")]),
+        torch.zeros_like(state[:, _slot_dims("ee_joints", "xarm7")], dtype=torch.bool),
+    )
+    reference = mods.embodiment_tokenizer(sources)
+    garbage = feats.clone()
+    garbage[:, 2] = 100.0 * torch.randn_like(garbage[:, 2])
+    changed = dict(sources, robot_joints=(garbage, valid))
+    torch.testing.assert_close(mods.embodiment_tokenizer(changed), reference, atol=ATOL, rtol=0)
+    garbage[:, 3] += 1.0
+    assert not torch.allclose(mods.embodiment_tokenizer(changed), reference, atol=1e-3)
+
+
+def test_actions_are_unnormalised_with_the_embodiment_statistics(two_embodiment_dataset):
+    """With every action expert's last layer outputting a constant normalised chunk c, the policy returns
+    c * std + mean of that embodiment on its valid dims and 0 elsewhere: red without the un-normalisation."""
+    policy = build_policy(two_embodiment_dataset).eval()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    generator = torch.Generator().manual_seed(5)
+    constants = {}
+    with torch.no_grad():
+        for name, mods in policy.embodiment_modules.items():
+            norm = mods.normalizer
+            norm.action_mean.copy_(10.0 + 5.0 * torch.randn(layout.ACTION.size, generator=generator))
+            norm.action_std.copy_(0.5 + torch.rand(layout.ACTION.size, generator=generator))
+            constants[name] = torch.zeros(policy.config.chunk_size, layout.ACTION.size)
+            for slot, expert in mods.action_experts.items():
+                last = expert[-1]
+                last.weight.zero_()
+                last.bias.copy_(torch.randn(last.bias.shape, generator=generator))
+                span = layout.ACTION.offsets[slot]
+                size = mods.action_slots[slot]
+                constants[name][:, span.start : span.start + size] = last.bias.view(policy.config.chunk_size, size)
+    chunk = policy.predict_action_chunk(batch)
+    for emb_id, name in ((1, "g1"), (3, "xarm7")):
+        norm = policy.embodiment_modules[name].normalizer
+        structural = torch.as_tensor(get_embodiment(name).action_mask)
+        expected = (constants[name] * norm.action_std + norm.action_mean) * structural
+        rows = _ids(batch) == emb_id
+        torch.testing.assert_close(chunk[rows], expected.expand(int(rows.sum()), -1, -1), atol=1e-4, rtol=1e-5)
+
+
+def test_states_are_normalised_with_the_embodiment_statistics(policy, batch):
+    """Shifting valid state dims and the embodiment's state mean alike leaves the output unchanged; shifting the
+    state alone does not (red if the state were fed unnormalised)."""
+    reference = policy.predict_action_chunk(batch)
+    shifted = {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}
+    shift = 0.3 * torch.ones(layout.STATE.size)
+    shifted[layout.STATE_KEY] = shifted[layout.STATE_KEY] + shift * shifted[layout.STATE_MASK_KEY]
+    assert not torch.allclose(policy.predict_action_chunk(shifted), reference, atol=1e-3)
+    means = {name: mods.normalizer.state_mean.clone() for name, mods in policy.embodiment_modules.items()}
+    try:
+        for mods in policy.embodiment_modules.values():
+            mods.normalizer.state_mean.add_(shift)
+        torch.testing.assert_close(policy.predict_action_chunk(shifted), reference, atol=ATOL, rtol=0)
+    finally:
+        for name, mods in policy.embodiment_modules.items():
+            mods.normalizer.state_mean.copy_(means[name])
