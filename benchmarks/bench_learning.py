@@ -1,0 +1,171 @@
+"""Does a policy learn the task? Success rates of MXT+ and stock ACT trained for the same wall-clock budget.
+
+For each target (embodiment:task, ``id`` variant): collects expert demos with ``egox-collect`` (seeds from 0),
+trains each policy with the stock ``lerobot-train`` at batch 32 for a fixed wall-clock budget (checkpoints every
+``--checkpoint-every`` steps; the run is stopped when the budget is spent), then evaluates ``--curve-points``
+checkpoints spread over the run, the last included, with the stock ``lerobot-eval`` on seeds from 100,000 (never
+used for collection). Prints, per policy and checkpoint: steps, samples seen, success rate with its 95% Wilson
+interval and the mean task score; writes ``results.json`` under ``--out``. Policies train one after the other,
+never side by side, so each gets the machine alike. Stages already done under ``--out`` are skipped.
+
+    .venv/bin/python benchmarks/bench_learning.py --targets xarm7:sort,z1:scoop --demos 50 --minutes 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+BATCH_SIZE = 32
+UNBOUNDED_STEPS = 10_000_000  # lerobot-train's --steps; the wall-clock budget stops the run first
+POLICY_ARGS = {
+    "mxt_plus": ["--policy.type=mxt_plus"],
+    "mxt": ["--policy.type=mxt"],
+    # Stock ACT cut down for CPU, with MXT+'s chunking (30 steps predicted, 10 executed).
+    "act": [
+        "--policy.type=act",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.dim_model=256",
+        "--policy.dim_feedforward=1024",
+        "--policy.chunk_size=30",
+        "--policy.n_action_steps=10",
+    ],
+}
+
+
+def _collect(embodiment: str, task: str, demos: int, root: Path, log: Path) -> None:
+    from lerobot_egox.commands import console_script, run_command
+    from lerobot_egox.experiment.plans import COLLECT_SEED
+
+    if root.exists():
+        return
+    command = [console_script("egox-collect"), f"--embodiment={embodiment}", f"--task={task}", "--variant=id"]
+    command += [f"--episodes={demos}", f"--seed={COLLECT_SEED}", f"--root={root}"]
+    run_command(command, log=log)
+
+
+def _train(policy: str, data: Path, out: Path, minutes: float, checkpoint_every: int, log: Path) -> dict:
+    """``lerobot-train`` until the wall-clock budget is spent; returns the run's record."""
+    from lerobot_egox.commands import lerobot_train_command
+    from lerobot_egox.experiment.plans import TRAIN_SEED
+
+    record_path = out.parent / f"{out.name}.json"
+    if record_path.exists():
+        return json.loads(record_path.read_text())
+    shutil.rmtree(out, ignore_errors=True)  # an interrupted run restarts: its budget is wall-clock time
+    command = lerobot_train_command(
+        data, out, POLICY_ARGS[policy], UNBOUNDED_STEPS, BATCH_SIZE, save_freq=checkpoint_every, seed=TRAIN_SEED
+    )
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start = time.monotonic()
+    with log.open("w") as stream:
+        stream.write("$ " + " ".join(command) + "\n")
+        stream.flush()
+        process = subprocess.Popen(command, stdout=stream, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            process.wait(timeout=minutes * 60)
+            raise RuntimeError(f"lerobot-train ended before its budget (status {process.returncode}); see {log}")
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGTERM)
+            process.wait()
+    # Checkpoint folders are named by step, zero-padded to the digits of --steps.
+    steps = sorted((p.name for p in (out / "checkpoints").iterdir() if p.name.isdigit()), key=int)
+    if not steps:
+        raise RuntimeError(f"no checkpoint within {minutes} minutes; lower --checkpoint-every (see {log})")
+    record = {"policy": policy, "wall_s": time.monotonic() - start, "checkpoints": steps, "batch_size": BATCH_SIZE}
+    record_path.write_text(json.dumps(record, indent=2))
+    return record
+
+
+def _spread(steps: list[str], points: int) -> list[str]:
+    """``points`` checkpoint folders evenly spread over the run, the last included."""
+    if points >= len(steps):
+        return steps
+    return sorted({steps[round((len(steps) - 1) * (i + 1) / points)] for i in range(points)}, key=int)
+
+
+def _evaluate(checkpoint: Path, embodiment: str, task: str, episodes: int, out: Path, log: Path) -> dict:
+    from lerobot_egox.commands import lerobot_eval_command, run_command
+    from lerobot_egox.experiment.plans import EVAL_SEED
+    from lerobot_egox.experiment.results import episode_metrics, mean_interval, wilson_interval
+
+    info = out / "eval_info.json"
+    if not info.exists():
+        shutil.rmtree(out, ignore_errors=True)  # lerobot-eval refuses an existing output dir
+        command = lerobot_eval_command(
+            checkpoint, out, embodiment, task, variant="id", n_episodes=episodes, batch_size=2, seed=EVAL_SEED
+        )
+        run_command(command, log=log)
+    successes, scores, _ = episode_metrics(info)
+    n = len(successes)
+    return {
+        "success_rate": sum(successes) / n,
+        "ci95": list(wilson_interval(sum(successes), n)),
+        "score": sum(scores) / n,
+        "score_ci95": mean_interval(scores),
+        "n_episodes": n,
+        "eval_seed": EVAL_SEED,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--targets", default="xarm7:sort,z1:scoop", help="comma-separated EMBODIMENT:TASK")
+    parser.add_argument("--policies", default="mxt_plus,act", help=f"comma-separated, of {sorted(POLICY_ARGS)}")
+    parser.add_argument("--demos", type=int, default=50)
+    parser.add_argument("--minutes", type=float, default=60.0, help="lerobot-train wall-clock budget per policy")
+    parser.add_argument("--checkpoint-every", type=int, default=500, help="steps")
+    parser.add_argument("--curve-points", type=int, default=3, help="checkpoints evaluated per run")
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench_learning"))
+    args = parser.parse_args()
+
+    out = args.out.absolute()
+    rows = []
+    print(f"{'target':<12} {'policy':<9} {'step':>6} {'samples':>8} {'success % (95% CI)':>20} {'score':>6}")
+    for target in args.targets.split(","):
+        embodiment, task = target.split(":")
+        data = out / "data" / f"{embodiment}_{task}_{args.demos}"
+        _collect(embodiment, task, args.demos, data, out / "logs" / f"collect_{data.name}.log")
+        for policy in args.policies.split(","):
+            name = f"{policy}_{data.name}_{args.minutes:g}min"
+            train_dir = out / "train" / name
+            record = _train(
+                policy, data, train_dir, args.minutes, args.checkpoint_every, out / "logs" / f"train_{name}.log"
+            )
+            for folder in _spread(record["checkpoints"], args.curve_points):
+                step = int(folder)
+                checkpoint = train_dir / "checkpoints" / folder / "pretrained_model"
+                eval_dir = out / "eval" / f"{name}_{folder}"
+                result = _evaluate(
+                    checkpoint,
+                    embodiment,
+                    task,
+                    args.eval_episodes,
+                    eval_dir,
+                    out / "logs" / f"eval_{eval_dir.name}.log",
+                )
+                row = {"target": target, "policy": policy, "demos": args.demos, "minutes": args.minutes}
+                row |= {"step": step, "samples": step * BATCH_SIZE, "train_wall_s": record["wall_s"], **result}
+                rows.append(row)
+                low, high = result["ci95"]
+                print(
+                    f"{target:<12} {policy:<9} {step:>6} {step * BATCH_SIZE:>8} "
+                    f"{100 * row['success_rate']:>6.0f} ({100 * low:>3.0f}-{100 * high:>3.0f}){'':>6} "
+                    f"{row['score']:>6.3f}",
+                    flush=True,
+                )
+                (out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
