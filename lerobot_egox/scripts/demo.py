@@ -11,12 +11,13 @@ The defaults finish in minutes on a 2-core CPU; the success rate of so short a t
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 from pathlib import Path
 
 from lerobot_egox.commands import lerobot_eval_command, lerobot_train_command, run_command
+from lerobot_egox.experiment.plans import EVAL_SEED
+from lerobot_egox.experiment.results import episode_metrics, wilson_interval
 from lerobot_egox.scripts import collect, validate, viz
 
 
@@ -62,12 +63,19 @@ def main(argv: list[str] | None = None) -> int:
     print("[4/4] evaluating with lerobot-eval", flush=True)
     shutil.rmtree(eval_dir, ignore_errors=True)  # lerobot-eval refuses an existing output dir
     policy_path = train_dir / "checkpoints" / "last" / "pretrained_model"
-    run_command(lerobot_eval_command(policy_path, eval_dir, args.embodiment, args.task, n_episodes=args.eval_episodes))
-    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    run_command(
+        lerobot_eval_command(
+            policy_path, eval_dir, args.embodiment, args.task, n_episodes=args.eval_episodes, seed=EVAL_SEED
+        )
+    )
+    successes, scores, videos = episode_metrics(eval_dir / "eval_info.json")
+    low, high = wilson_interval(sum(successes), len(successes))
     print(
-        f"\nEgoX demo done: data {data}, rerun recording {root / f'{name}_episode0.rrd'}, "
-        f"policy {train_dir}, evaluation {eval_dir}: success {overall.get('pc_success')}% "
-        f"over {args.eval_episodes} episodes after {args.steps} training steps"
+        f"\nEgoX demo done: data {data}, rerun recording {root / f'{name}_episode0.rrd'}, policy {train_dir}.\n"
+        f"After {args.steps} training steps, success {sum(successes)}/{len(successes)} = "
+        f"{100 * sum(successes) / len(successes):.0f}% (95% Wilson interval {100 * low:.0f}-{100 * high:.0f}%), "
+        f"mean task score {sum(scores) / len(scores):.2f}, on evaluation seeds from {EVAL_SEED} (never collected).\n"
+        f"Rollout videos: {Path(videos[0]).parent if videos else eval_dir / 'videos'}"
     )
     return 0
 
