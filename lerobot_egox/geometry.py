@@ -100,6 +100,28 @@ def matrix_from_rot6d(rot6d: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=-1)
 
 
+ROT6D_MIN_NORM = 1e-6  # shorter 6D columns have no reliable direction (and underflow when squared)
+ROT6D_MAX_NORM = 1e6  # longer ones are not a rotation anyone meant (and overflow when squared, from ~1e154)
+ROT6D_MIN_SINE = 1e-3  # columns closer to parallel (about 0.06 degrees) leave the second axis to rounding noise
+
+
+def rot6d_is_degenerate(rot6d: np.ndarray) -> np.ndarray:
+    """``(..., 6)`` -> ``(...)`` bool: True where :func:`matrix_from_rot6d` has no well-defined answer.
+
+    That is where a column is not finite, shorter than :data:`ROT6D_MIN_NORM` or longer than
+    :data:`ROT6D_MAX_NORM`, or where the sine of the angle between the columns is below :data:`ROT6D_MIN_SINE`
+    (zero, parallel or anti-parallel columns). Any 6D rotation written by :func:`rot6d_from_matrix` passes.
+    """
+    a, b = rot6d[..., :3], rot6d[..., 3:6]
+    with np.errstate(all="ignore"):
+        norm_a, norm_b = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
+        sine = np.linalg.norm(np.cross(a, b), axis=-1) / (norm_a * norm_b)
+    # Written as "not (all fine)" so that NaN, which fails every comparison, counts as degenerate.
+    fine = (norm_a >= ROT6D_MIN_NORM) & (norm_a <= ROT6D_MAX_NORM) & (norm_b >= ROT6D_MIN_NORM)
+    fine &= (norm_b <= ROT6D_MAX_NORM) & (sine >= ROT6D_MIN_SINE)
+    return ~fine
+
+
 def rot6d_error(rot6d: np.ndarray) -> np.ndarray:
     """How far ``(..., 6)`` is from a valid 6D rotation: max of |norm - 1| of both columns and |their dot|."""
     a, b = rot6d[..., :3], rot6d[..., 3:6]

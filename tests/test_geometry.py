@@ -115,3 +115,40 @@ def test_elementary_rotations_and_slerp():
     r0, r1 = geometry.rot_z(0.2), geometry.rot_z(1.0)
     assert np.allclose(geometry.slerp(r0, r1, 0.25), geometry.rot_z(0.4))
     assert np.allclose(geometry.slerp(r0, r1, 0.0), r0) and np.allclose(geometry.slerp(r0, r1, 1.0), r1)
+
+
+@given(quats)
+def test_rot6d_of_every_rotation_is_not_degenerate(quat):
+    rot6d = geometry.rot6d_from_matrix(geometry.matrix_from_quat(quat))
+    assert not geometry.rot6d_is_degenerate(rot6d)
+    assert not geometry.rot6d_is_degenerate(rot6d.astype(np.float32))  # as stored in datasets and actions
+
+
+@given(vec3.filter(lambda v: np.linalg.norm(v) > 1e-3), st.sampled_from([1.0, -1.0, 1e-3, 7.0]))
+def test_zero_parallel_and_out_of_range_columns_are_degenerate(column, scale):
+    degenerate = [
+        np.zeros(6),
+        np.concatenate([column, scale * column]),  # parallel or anti-parallel
+        np.concatenate([column, np.zeros(3)]),
+        np.concatenate([np.zeros(3), column]),
+        np.concatenate([column * 1e-300, np.cross(column, [1.0, 2.0, 3.0]) * 1e-300]),  # underflows when squared
+        np.concatenate([column * 1e300, np.cross(column, [1.0, 2.0, 3.0]) * 1e300]),  # overflows when squared
+        np.concatenate([column, [np.nan, 0.0, 1.0]]),
+    ]
+    assert geometry.rot6d_is_degenerate(np.stack(degenerate)).all()
+
+
+def test_rot6d_degeneracy_thresholds():
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    tilt = geometry.ROT6D_MIN_SINE * 2
+    assert not geometry.rot6d_is_degenerate(np.concatenate([x, x + tilt * y]))
+    assert geometry.rot6d_is_degenerate(np.concatenate([x, x + tilt / 4 * y]))
+    assert not geometry.rot6d_is_degenerate(np.concatenate([x, y]) * geometry.ROT6D_MAX_NORM / 2)
+    assert geometry.rot6d_is_degenerate(np.concatenate([x, y]) * geometry.ROT6D_MAX_NORM * 2)
+    assert geometry.rot6d_is_degenerate(np.concatenate([x, y]) * geometry.ROT6D_MIN_NORM / 2)
+
+
+@given(arrays(np.float64, 6, elements=st.floats(-1e8, 1e8, allow_nan=False, allow_subnormal=False, width=64)))
+def test_every_non_degenerate_rot6d_gives_a_rotation(rot6d):
+    if not geometry.rot6d_is_degenerate(rot6d):
+        assert geometry.rotation_error(geometry.matrix_from_rot6d(rot6d)) < 1e-9

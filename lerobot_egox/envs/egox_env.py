@@ -25,9 +25,12 @@ class EgoXEnv(gym.Env):
 
     Observation: ``pixels/main`` (H, W, 3) uint8 from the main camera, ``agent_pos`` the EgoX
     ``observation.state`` (105), ``state_mask`` / ``action_mask`` (float32 0/1), ``embodiment_id`` (1,).
-    Action: an EgoX ``action`` vector; slots outside the embodiment's action mask are ignored.
+    Action: an EgoX ``action`` vector; slots outside the embodiment's action mask are ignored. Any finite action
+    is safe: the controller drops out-of-bounds and degenerate targets (see :mod:`lerobot_egox.envs.controller`);
+    NaN or inf in a commanded slot raises ``ValueError``.
     Reward: the increase of the task score, so an episode's return is its final score.
-    ``info``: ``is_success``, ``score`` and the task's per-substep credits.
+    ``info``: ``is_success``, ``score``, the task's per-substep credits, and ``controller_fallbacks``: the targets
+    the controller dropped and the IK solves it abandoned since the reset.
     """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": layout.FPS}
@@ -115,6 +118,8 @@ class EgoXEnv(gym.Env):
         return self._observation(), self._info()
 
     def step(self, action: np.ndarray):
+        if self._last is None:
+            raise gym.error.ResetNeeded("EgoXEnv.step() called before reset(): call reset() first")
         previous = self.controller.targets.copy()
         targets = self.controller.command(np.asarray(action), self.world_from_fu(), self._fu0)
         for k in range(1, SUBSTEPS + 1):
@@ -178,7 +183,12 @@ class EgoXEnv(gym.Env):
 
     def _info(self) -> dict:
         assert self._last is not None
-        return {"is_success": self._last.is_success, "score": self._last.score, **self._last.credits}
+        return {
+            "is_success": self._last.is_success,
+            "score": self._last.score,
+            **self._last.credits,
+            "controller_fallbacks": self.controller.fallbacks,
+        }
 
 
 def model_qadr(model: mujoco.MjModel, joint: str) -> int:
