@@ -1,5 +1,6 @@
 import functools
 
+import mink
 import mujoco
 import numpy as np
 import pytest
@@ -237,3 +238,18 @@ def test_a_degenerate_rotation_keeps_the_last_valid_target(embodiment):
     for frame, task in tasks.items():
         np.testing.assert_array_equal(task.transform_target_to_world.as_matrix(), after_valid[frame])
     assert info["controller_fallbacks"] == 2 * len(commanded_slots(env, "pose"))
+
+
+@pytest.mark.parametrize("unsolvable", [1e30, np.nan], ids=["no_qp_solution", "non_finite_solution"])
+def test_a_failed_ik_solve_leaves_the_configuration_as_it_was(unsolvable):
+    """The sanitising step keeps such targets out; the solve itself is the last guard."""
+    env = robust_env("xarm7")
+    env.reset(seed=0)
+    ctrl = env.controller
+    start = ctrl.configuration.q.copy()
+    target = np.eye(4)
+    target[:3, 3] = unsolvable
+    ctrl.frame_tasks["right"].set_target(mink.SE3.from_matrix(target))
+    with np.errstate(all="ignore"):
+        assert not ctrl._solve_ik([ctrl.posture, ctrl.frame_tasks["right"]])
+    np.testing.assert_array_equal(ctrl.configuration.q, start)

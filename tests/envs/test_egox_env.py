@@ -79,15 +79,56 @@ def test_random_actions_do_not_solve_the_task():
     assert info["score"] < 0.5 and not info["is_success"]
 
 
-def test_bad_actions_raise_clearly():
-    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+def test_bad_actions_raise_clearly_and_change_nothing():
+    env = EgoXEnv("r1lite", "sort", "id", obs_type="agent_pos")
     obs, _ = env.reset(seed=0)
+    qpos, ik = env.data.qpos.copy(), env.controller.configuration.q.copy()
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros(3))
     bad = hold_action(obs)
-    bad[0] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
+    bad[layout.ACTION.offsets["body_pose"].start] = np.nan
+    bad[layout.ACTION.offsets["right_ee_keypoints"].start + 4] = -np.inf
+    with pytest.raises(
+        ValueError, match=r"2 commanded dimension\(s\) of r1lite: body_pose.x, right_ee_keypoints.kp1.y"
+    ):
         env.step(bad)
+    np.testing.assert_array_equal(env.data.qpos, qpos)
+    np.testing.assert_array_equal(env.controller.configuration.q, ik)
+
+
+@pytest.mark.parametrize("embodiment", ["xarm7", "z1"])
+def test_values_outside_the_action_mask_are_ignored(embodiment):
+    """NaN, inf or huge values where the embodiment has no target change nothing, as if they were 0."""
+    runs = []
+    for fill in (0.0, np.nan, np.inf, -1e300):
+        env = EgoXEnv(embodiment, "sort", "id", obs_type="agent_pos")
+        obs, _ = env.reset(seed=0)
+        action = hold_action(obs).astype(np.float64)
+        action[obs["action_mask"] == 0] = fill
+        for _ in range(3):
+            obs, _, _, _, info = env.step(action)
+        assert info["controller_fallbacks"] == 0
+        runs.append((env.data.qpos.copy(), obs["agent_pos"]))
+    for qpos, state in runs[1:]:
+        np.testing.assert_array_equal(qpos, runs[0][0])
+        np.testing.assert_array_equal(state, runs[0][1])
+
+
+def test_step_before_reset_raises():
+    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+    with pytest.raises(gym.error.ResetNeeded, match=r"reset\(\)"):
+        env.step(np.zeros(layout.ACTION.size))
+
+
+def test_info_reports_controller_fallbacks_as_a_scalar():
+    """lerobot-eval reads ``is_success``; the fallback count is an extra scalar key, reset with the episode."""
+    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+    _, info = env.reset(seed=0)
+    assert info["controller_fallbacks"] == 0
+    _, _, _, _, info = env.step(np.zeros(layout.ACTION.size))  # zero 6D columns: the pose target is dropped
+    assert info["controller_fallbacks"] == 1 and np.isscalar(info["controller_fallbacks"])
+    _, info = env.reset(seed=0)
+    assert info["controller_fallbacks"] == 0
 
 
 def test_reset_is_deterministic_per_seed():
