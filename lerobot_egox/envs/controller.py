@@ -21,8 +21,8 @@ finite action can break the controller (a NaN IK state, NaN set-points, a MuJoCo
   huge columns), a keypoint target with a coordinate beyond +-:data:`MAX_KEYPOINT` (in the EE frame). The
   experts' targets lie well inside. Dropping rather than clamping keeps a far-out target from flinging the arm to
   the edge of its reach;
-- an IK solve that fails (the QP has no solution, or its result is not finite) is abandoned: the joint targets
-  stay where they were and the frame tasks keep their previous targets.
+- an IK solve that fails (the QP has no solution, or its result is not finite) is abandoned: the IK configuration
+  and the arm and body joint targets stay where they were (a last guard: the bounds keep such targets out).
 
 :attr:`Controller.fallbacks` counts the dropped targets and abandoned solves since the last reset, so a policy that
 sends garbage shows up (the env reports it in ``info["controller_fallbacks"]``). Targets inside the bounds are
@@ -174,7 +174,6 @@ class Controller:
         slots, dropped = self.sanitise(action)
         self.fallbacks += len(dropped)
         sizes = self.robot.spec.slot_sizes(layout.ACTION_KEY)
-        previous = {task: task.transform_target_to_world for task in self._frame_tasks()}
         tasks = [self.posture]
         if self.body_task is not None:
             if "body_pose" not in dropped:
@@ -190,8 +189,6 @@ class Controller:
                 tasks.append(self.frame_tasks[ee.side])
         if not self._solve_ik(tasks):
             self.fallbacks += 1
-            for task, target in previous.items():
-                task.set_target(target)
         targets = self.configuration.q[self._kin_qadr].copy()
         for ee in self.robot.end_effectors:
             name = f"{ee.side}_ee_keypoints"
@@ -205,9 +202,6 @@ class Controller:
         self.targets = targets
         return targets
 
-    def _frame_tasks(self) -> list[mink.FrameTask]:
-        return [*self.frame_tasks.values(), *([self.body_task] if self.body_task is not None else [])]
-
     def _solve_ik(self, tasks: list[mink.Task]) -> bool:
         """Move the IK configuration toward the tasks' targets. A failed solve (no QP solution, or a result that
         is not finite) leaves the configuration as it was and returns False."""
@@ -218,12 +212,12 @@ class Controller:
                 velocity = mink.solve_ik(self.configuration, tasks, dt, solver="daqp", damping=1e-3, limits=self.limits)
                 self.configuration.integrate_inplace(velocity, dt)
         except mink.NoSolutionFound:
+            solved = False
+        else:
+            solved = bool(np.all(np.isfinite(self.configuration.q)))
+        if not solved:
             self.configuration.update(start)
-            return False
-        if not np.all(np.isfinite(self.configuration.q)):
-            self.configuration.update(start)
-            return False
-        return True
+        return solved
 
     def keypoints(self, ee: EndEffector, ee_q: np.ndarray) -> np.ndarray:
         """EE link keypoints (K, 3) in the EE frame for EE joint angles ``ee_q`` (forward kinematics)."""

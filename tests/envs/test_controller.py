@@ -206,11 +206,13 @@ def test_targets_beyond_the_bounds_are_dropped_and_counted():
     # a value in a slot outside the action mask is no target at all: neither dropped nor counted
     masked = valid.copy()
     masked[layout.ACTION.offsets["left_ee_pose"]] = 1e30
+    masked[keypoints.start + 12 : keypoints.stop] = 1e30  # a fifth keypoint, which the four-finger hand lacks
     assert not env.controller.sanitise(masked).dropped
 
 
+@pytest.mark.parametrize("fault", ROTATION_FAULTS)
 @pytest.mark.parametrize("embodiment", ROBUST_EMBODIMENTS)
-def test_a_degenerate_rotation_keeps_the_last_valid_target(embodiment):
+def test_a_degenerate_rotation_keeps_the_last_valid_target(embodiment, fault):
     """Right after a reset the last valid targets are where the end effectors and the body are; later, the last
     valid action's."""
     env = robust_env(embodiment)
@@ -221,7 +223,7 @@ def test_a_degenerate_rotation_keeps_the_last_valid_target(embodiment):
         tasks[env.robot.body_frame] = ctrl.body_task
     broken = hold_action(obs)
     for name in commanded_slots(env, "pose"):
-        broken[layout.ACTION.offsets[name]] = 0.0  # zero 6D columns, position at the camera
+        broken[layout.ACTION.offsets[name]][3:] = broken_rotation(fault, np.array([0.2, -0.7, 0.4]))
     at_reset = {frame: task.transform_target_to_world.as_matrix() for frame, task in tasks.items()}
     for frame, target in at_reset.items():
         kind = "body" if frame == env.robot.body_frame else "site"
