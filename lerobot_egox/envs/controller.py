@@ -95,7 +95,9 @@ class Controller:
         self.targets = np.zeros(len(joints))
         self.fallbacks = 0
         self._commanded = robot.spec.action_mask.astype(bool)
-        self._bounds = {name: slot_bounds(name) for name in robot.spec.slot_sizes(layout.ACTION_KEY)}
+        self._sizes = robot.spec.slot_sizes(layout.ACTION_KEY)
+        self._bounds = {name: slot_bounds(name) for name in self._sizes}
+        self._pose_slots = [name for name in self._sizes if layout.ACTION.slot(name).kind == "pose"]
         self._retarget = {ee.side: self._retarget_kinematics(ee) for ee in robot.end_effectors if ee.ee_joints}
 
     def _retarget_kinematics(self, ee: EndEffector) -> dict[str, np.ndarray]:
@@ -160,10 +162,8 @@ class Controller:
             )
         slots = layout.ACTION.split(np.where(self._commanded, action, 0.0))
         dropped = frozenset(
-            name
-            for name, bound in self._bounds.items()
-            if np.any(np.abs(slots[name]) > bound)
-            or (layout.ACTION.slot(name).kind == "pose" and geometry.rot6d_is_degenerate(slots[name][3:]))
+            [name for name, bound in self._bounds.items() if np.any(np.abs(slots[name]) > bound)]
+            + [name for name in self._pose_slots if geometry.rot6d_is_degenerate(slots[name][3:])]
         )
         return SanitisedAction(slots, dropped)
 
@@ -173,7 +173,7 @@ class Controller:
         and a failed IK solve abandoned, as the module docstring says."""
         slots, dropped = self.sanitise(action)
         self.fallbacks += len(dropped)
-        sizes = self.robot.spec.slot_sizes(layout.ACTION_KEY)
+        sizes = self._sizes
         tasks = [self.posture]
         if self.body_task is not None:
             if "body_pose" not in dropped:

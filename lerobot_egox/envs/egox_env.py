@@ -59,6 +59,7 @@ class EgoXEnv(gym.Env):
         self.data = mujoco.MjData(self.model)
         self.controller = Controller(self.robot, self.model)
         self._renderer: mujoco.Renderer | None = None
+        self._frame: np.ndarray | None = None  # the main-camera frame of the current state, once rendered
         self._camera = self.model.camera(self.robot.camera).id
         self._fu0 = np.eye(4)
         self._score = 0.0
@@ -100,6 +101,7 @@ class EgoXEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
+        self._frame = None
         for joint, value in self.robot.home.items():
             self.data.qpos[model_qadr(self.model, joint)] = value
         for ee in self.robot.end_effectors:
@@ -122,6 +124,7 @@ class EgoXEnv(gym.Env):
             raise gym.error.ResetNeeded("EgoXEnv.step() called before reset(): call reset() first")
         previous = self.controller.targets.copy()
         targets = self.controller.command(np.asarray(action), self.world_from_fu(), self._fu0)
+        self._frame = None
         for k in range(1, SUBSTEPS + 1):
             self.controller.apply(previous + (targets - previous) * (k / SUBSTEPS), self.data)
             mujoco.mj_step(self.model, self.data)
@@ -131,11 +134,15 @@ class EgoXEnv(gym.Env):
         return self._observation(), float(reward), self._last.is_success, False, self._info()
 
     def render(self) -> np.ndarray:
-        if self._renderer is None:
-            h, w = self.image_size
-            self._renderer = mujoco.Renderer(self.model, h, w)
-        self._renderer.update_scene(self.data, self._camera)
-        return self._renderer.render().copy()
+        """The main-camera frame (H, W, 3) uint8 of the current state. It is rendered once per reset or step: the
+        observation's ``pixels/main`` and a video frame (``lerobot-eval`` records one per step) share it."""
+        if self._frame is None:
+            if self._renderer is None:
+                h, w = self.image_size
+                self._renderer = mujoco.Renderer(self.model, h, w)
+            self._renderer.update_scene(self.data, self._camera)
+            self._frame = self._renderer.render().copy()
+        return self._frame.copy()
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -146,3 +146,21 @@ def test_unsimulated_pair_raises(monkeypatch):
     monkeypatch.setitem(SIMULATED, "z1", ("scoop",))  # every simulated embodiment has every task now
     with pytest.raises(ValueError, match="z1/sort is not simulated"):
         EgoXEnv("z1", "sort", "id")
+
+
+def test_render_is_the_frame_of_the_current_state():
+    """The observation's frame and ``render()`` (a video frame in lerobot-eval) are one rendering of each state."""
+    env = EgoXEnv("xarm7", "sort", "id", image_size=(32, 32))
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(env.render(), obs["pixels"]["main"])
+    action = hold_action(obs)
+    action[layout.ACTION.offsets["right_ee_pose"]][:3] += [0.0, 0.1, 0.1]  # the hand moves in view
+    for _ in range(3):
+        previous = obs["pixels"]["main"]
+        obs, *_ = env.step(action)
+        frame = env.render()
+        np.testing.assert_array_equal(frame, obs["pixels"]["main"])
+        assert not np.array_equal(frame, previous)
+    frame[:] = 0  # a caller's copy
+    env._renderer.update_scene(env.data, env._camera)
+    np.testing.assert_array_equal(env.render(), env._renderer.render())
