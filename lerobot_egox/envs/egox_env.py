@@ -25,9 +25,12 @@ class EgoXEnv(gym.Env):
 
     Observation: ``pixels/main`` (H, W, 3) uint8 from the main camera, ``agent_pos`` the EgoX
     ``observation.state`` (105), ``state_mask`` / ``action_mask`` (float32 0/1), ``embodiment_id`` (1,).
-    Action: an EgoX ``action`` vector; slots outside the embodiment's action mask are ignored.
+    Action: an EgoX ``action`` vector; slots outside the embodiment's action mask are ignored. Any finite action
+    is safe: the controller drops out-of-bounds and degenerate targets (see :mod:`lerobot_egox.envs.controller`);
+    NaN or inf in a commanded slot raises ``ValueError``.
     Reward: the increase of the task score, so an episode's return is its final score.
-    ``info``: ``is_success``, ``score`` and the task's per-substep credits.
+    ``info``: ``is_success``, ``score``, the task's per-substep credits, and ``controller_fallbacks``: the targets
+    the controller dropped and the IK solves it abandoned since the reset.
     """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": layout.FPS}
@@ -56,6 +59,7 @@ class EgoXEnv(gym.Env):
         self.data = mujoco.MjData(self.model)
         self.controller = Controller(self.robot, self.model)
         self._renderer: mujoco.Renderer | None = None
+        self._frame: np.ndarray | None = None  # the main-camera frame of the current state, once rendered
         self._camera = self.model.camera(self.robot.camera).id
         self._fu0 = np.eye(4)
         self._score = 0.0
@@ -97,6 +101,7 @@ class EgoXEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
+        self._frame = None
         for joint, value in self.robot.home.items():
             self.data.qpos[model_qadr(self.model, joint)] = value
         for ee in self.robot.end_effectors:
@@ -115,8 +120,11 @@ class EgoXEnv(gym.Env):
         return self._observation(), self._info()
 
     def step(self, action: np.ndarray):
+        if self._last is None:
+            raise gym.error.ResetNeeded("EgoXEnv.step() called before reset(): call reset() first")
         previous = self.controller.targets.copy()
         targets = self.controller.command(np.asarray(action), self.world_from_fu(), self._fu0)
+        self._frame = None
         for k in range(1, SUBSTEPS + 1):
             self.controller.apply(previous + (targets - previous) * (k / SUBSTEPS), self.data)
             mujoco.mj_step(self.model, self.data)
@@ -126,11 +134,15 @@ class EgoXEnv(gym.Env):
         return self._observation(), float(reward), self._last.is_success, False, self._info()
 
     def render(self) -> np.ndarray:
-        if self._renderer is None:
-            h, w = self.image_size
-            self._renderer = mujoco.Renderer(self.model, h, w)
-        self._renderer.update_scene(self.data, self._camera)
-        return self._renderer.render().copy()
+        """The main-camera frame (H, W, 3) uint8 of the current state. It is rendered once per reset or step: the
+        observation's ``pixels/main`` and a video frame (``lerobot-eval`` records one per step) share it."""
+        if self._frame is None:
+            if self._renderer is None:
+                h, w = self.image_size
+                self._renderer = mujoco.Renderer(self.model, h, w)
+            self._renderer.update_scene(self.data, self._camera)
+            self._frame = self._renderer.render().copy()
+        return self._frame.copy()
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -178,7 +190,12 @@ class EgoXEnv(gym.Env):
 
     def _info(self) -> dict:
         assert self._last is not None
-        return {"is_success": self._last.is_success, "score": self._last.score, **self._last.credits}
+        return {
+            "is_success": self._last.is_success,
+            "score": self._last.score,
+            **self._last.credits,
+            "controller_fallbacks": self.controller.fallbacks,
+        }
 
 
 def model_qadr(model: mujoco.MjModel, joint: str) -> int:
