@@ -1,8 +1,11 @@
 """EgoX: egocentric cross-embodiment datasets, MXT+ policies and MuJoCo tasks for LeRobot.
 
-Importing this package registers the LeRobot policy types ``mxt_plus`` and ``mxt`` and the env type ``egox``.
+Importing this package registers the LeRobot policy types ``mxt_plus`` and ``mxt`` and the env type ``egox``, and
+makes ``LeRobotDataset`` answer delta-timestamp queries one column at a time (``lerobot_egox.fast_delta_query``).
 """
 
 __version__ = "0.1.0"
 
-from lerobot_egox import envs, policies  # noqa: F401  (registration side effects)
+from lerobot_egox import envs, fast_delta_query, policies  # noqa: F401  (registration side effects)
+
+fast_delta_query.install()

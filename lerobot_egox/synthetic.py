@@ -98,15 +98,22 @@ def write_synthetic_dataset(
     seed: int = 0,
     repo_id: str | None = None,
     dropout: float = 0.0,
+    use_videos: bool = True,
 ) -> Path:
     """Write ``episodes`` episodes of ``frames`` frames per embodiment and return the dataset root.
 
     With ``dropout`` > 0 each end effector is lost (its pose and keypoints marked invalid in state and action) in
     runs of frames covering about that fraction of the episode, as when a tracked hand leaves the view.
+    ``use_videos=False`` stores the images as PNG in the parquet files instead of as video.
     """
     rng = np.random.default_rng(seed)
     with EgoXDatasetWriter(
-        root, repo_id=repo_id, image_size=image_size, source="synthetic", settings={"seed": seed}
+        root,
+        repo_id=repo_id,
+        image_size=image_size,
+        source="synthetic",
+        settings={"seed": seed},
+        use_videos=use_videos,
     ) as writer:
         for name in embodiments:
             spec = get_embodiment(name)

@@ -1,0 +1,136 @@
+"""Faster delta-timestamp queries for LeRobot 0.6.x datasets: each column is read on its own.
+
+With ``delta_timestamps`` (ACT's action chunk, MXT+'s future observations) LeRobot 0.6.1's
+``DatasetReader._query_hf_dataset`` runs ``hf_dataset[key][indices]`` once per delta key. Because the
+``datasets`` table carries a custom transform (``hf_transform_to_torch``), that expression builds a ``Column``
+(three deep copies of every feature, per-dimension names included) and then fetches, decodes and converts
+*every* column of the queried rows, to keep one. ``_get_query_timestamps`` does the same to read ``timestamp``.
+On an EgoX dataset (105 + 57 named state/action dimensions and their masks) these queries cost more than
+decoding the video frames.
+
+``ColumnViewDatasetReader`` answers the same queries from cached single-column views
+(``hf_dataset.select_columns(key)``, a zero-copy projection that keeps the transform), so each query fetches and
+converts only its own column. The transform is column-wise, so items are identical (keys, dtypes, values,
+``*_is_pad``); when the table carries any other format or transform the reader defers to LeRobot's own query.
+
+``install()`` (called when ``lerobot_egox`` is imported) makes ``LeRobotDataset`` build this reader, only for the
+lerobot versions it was verified on (``VERIFIED_LEROBOT_VERSIONS``); otherwise it does nothing. Set
+``LEROBOT_EGOX_STOCK_DATASET_READER=1`` to keep LeRobot's reader. A DataLoader worker started with ``spawn``
+(lerobot-train's default) unpickles the reader by its class, which imports this package there too.
+
+The upstream fix is the same change inside ``lerobot/datasets/dataset_reader.py``: a cached
+``_column_view(key)`` (``hf_dataset.select_columns(key)``, rebuilt when ``hf_dataset`` or its format changes),
+used by ``_query_hf_dataset`` as ``torch.stack(self._column_view(key)[relative_indices][key])`` and by
+``_get_query_timestamps`` for ``timestamp``. LeRobot's main branch has since done this (single-column views,
+plus batched ``get_items``); once a release with it is the minimum, drop this module.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from importlib.metadata import version
+from typing import Any
+
+import datasets
+import torch
+from lerobot.datasets import lerobot_dataset
+from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.datasets.io_utils import hf_transform_to_torch
+from packaging.specifiers import SpecifierSet
+from packaging.version import Version
+
+logger = logging.getLogger(__name__)
+
+VERIFIED_LEROBOT_VERSIONS = SpecifierSet(">=0.6.0,<0.7")
+"""lerobot versions whose ``DatasetReader`` queries this reader was checked to reproduce item for item."""
+
+STOCK_READER_ENV = "LEROBOT_EGOX_STOCK_DATASET_READER"
+"""Environment variable; ``1`` keeps LeRobot's own reader."""
+
+_TIMESTAMP_KEY = "timestamp"
+
+
+class ColumnViewDatasetReader(DatasetReader):
+    """LeRobot's ``DatasetReader`` whose delta-timestamp queries read one column at a time."""
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_column_views", None)  # rebuilt on first use in the receiving process
+        return state
+
+    def _column_views_valid(self) -> bool:
+        """Whether single-column views can stand in for row queries: LeRobot's own column-wise transform."""
+        fmt = self.hf_dataset.format
+        return fmt["type"] == "custom" and fmt["format_kwargs"].get("transform") is hf_transform_to_torch
+
+    def _column_view(self, key: str) -> datasets.Dataset:
+        """A cached ``select_columns(key)`` view of ``hf_dataset``, rebuilt when the table or its format changes."""
+        source, fmt = self.hf_dataset, self.hf_dataset.format
+        cached = self.__dict__.get("_column_views")
+        if cached is None or cached[0] is not source or cached[1] != fmt:
+            cached = (source, fmt, {})
+            self._column_views = cached
+        views = cached[2]
+        if key not in views:
+            views[key] = source.select_columns(key)
+        return views[key]
+
+    def _relative(self, indices: list[int]) -> list[int]:
+        if self._absolute_to_relative_idx is None:
+            return indices
+        return [self._absolute_to_relative_idx[idx] for idx in indices]
+
+    def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
+        if not self._column_views_valid():
+            return super()._query_hf_dataset(query_indices)
+        return {
+            key: torch.stack(self._column_view(key)[self._relative(q_idx)][key])
+            for key, q_idx in query_indices.items()
+            if key not in self._meta.video_keys
+        }
+
+    def _get_query_timestamps(
+        self, current_ts: float, query_indices: dict[str, list[int]] | None = None
+    ) -> dict[str, list[float]]:
+        if not self._column_views_valid():
+            return super()._get_query_timestamps(current_ts, query_indices)
+        query_timestamps = {}
+        for key in self._meta.video_keys:
+            if query_indices is not None and key in query_indices:
+                rows = self._column_view(_TIMESTAMP_KEY)[self._relative(query_indices[key])]
+                query_timestamps[key] = torch.stack(rows[_TIMESTAMP_KEY]).tolist()
+            else:
+                query_timestamps[key] = [current_ts]
+        return query_timestamps
+
+
+def is_installed() -> bool:
+    """Whether ``LeRobotDataset`` builds ``ColumnViewDatasetReader``."""
+    return lerobot_dataset.DatasetReader is ColumnViewDatasetReader
+
+
+def install() -> bool:
+    """Make ``LeRobotDataset`` build ``ColumnViewDatasetReader`` on verified lerobot versions; return whether it
+    does. Datasets built before keep their reader."""
+    installed_version = version("lerobot")
+    if os.environ.get(STOCK_READER_ENV) == "1":
+        logger.info("%s=1: LeRobot's own dataset reader is kept", STOCK_READER_ENV)
+        return False
+    if Version(installed_version) not in VERIFIED_LEROBOT_VERSIONS:
+        logger.info(
+            "lerobot %s is not one of %s: LeRobot's own dataset reader is kept",
+            installed_version,
+            VERIFIED_LEROBOT_VERSIONS,
+        )
+        return False
+    if lerobot_dataset.DatasetReader not in (DatasetReader, ColumnViewDatasetReader):
+        logger.info("LeRobotDataset already builds %s: it is kept", lerobot_dataset.DatasetReader.__qualname__)
+        return False
+    lerobot_dataset.DatasetReader = ColumnViewDatasetReader
+    return True
+
+
+def uninstall() -> None:
+    """Make ``LeRobotDataset`` build LeRobot's own ``DatasetReader`` again."""
+    lerobot_dataset.DatasetReader = DatasetReader
