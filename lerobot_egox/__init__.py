@@ -1,7 +1,8 @@
 """EgoX: egocentric cross-embodiment datasets, MXT+ policies and MuJoCo tasks for LeRobot.
 
-Importing this package registers the LeRobot policy types ``mxt_plus`` and ``mxt`` and the env type ``egox``, and
-has LeRobot decode videos with pyav, without its torchcodec error page, where torchcodec cannot load.
+Importing this package registers the LeRobot policy types ``mxt_plus`` and ``mxt`` and the env type ``egox``, has
+LeRobot decode videos with pyav, without its torchcodec error page, where torchcodec cannot load, and makes
+``LeRobotDataset`` answer delta-timestamp queries one column at a time (``lerobot_egox.fast_delta_query``).
 """
 
 __version__ = "0.1.0"
@@ -10,4 +11,6 @@ from lerobot_egox.video_backend import use_pyav_when_torchcodec_cannot_load
 
 use_pyav_when_torchcodec_cannot_load()
 
-from lerobot_egox import envs, policies  # noqa: E402, F401  (registration side effects)
+from lerobot_egox import envs, fast_delta_query, policies  # noqa: E402, F401  (registration side effects)
+
+fast_delta_query.install()
