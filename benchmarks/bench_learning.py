@@ -1,12 +1,13 @@
 """Does a policy learn the task? Success rates of MXT+ and stock ACT trained for the same wall-clock budget.
 
 For each target (embodiment:task, ``id`` variant): collects expert demos with ``egox-collect`` (seeds from 0),
-trains each policy with the stock ``lerobot-train`` at batch 32 for a fixed wall-clock budget (checkpoints every
-``--checkpoint-every`` steps; the run is stopped when the budget is spent), then evaluates ``--curve-points``
-checkpoints spread over the run, the last included, with the stock ``lerobot-eval`` on seeds from 100,000 (never
-used for collection). Prints, per policy and checkpoint: steps, samples seen, success rate with its 95% Wilson
-interval and the mean task score; writes ``results.json`` under ``--out``. Policies train one after the other,
-never side by side, so each gets the machine alike. Stages already done under ``--out`` are skipped.
+trains each policy with the stock ``lerobot-train`` at batch 32 (2 workers, 1 torch thread) for a fixed
+wall-clock budget (checkpoints every ``--checkpoint-every`` steps; the run is stopped when the budget is spent),
+then evaluates ``--curve-points`` checkpoints spread over the run, the last included, with the stock
+``lerobot-eval`` on seeds from 100,000 (never used for collection). Prints, per policy and checkpoint: steps,
+samples seen, success rate with its 95% Wilson interval and the mean task score; writes ``results.json`` under
+``--out``. Policies train one after the other, never side by side, so each gets the machine alike. Stages already
+done under ``--out`` are skipped.
 
     .venv/bin/python benchmarks/bench_learning.py --targets xarm7:sort,z1:scoop --demos 50 --minutes 60
 """
@@ -26,6 +27,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 BATCH_SIZE = 32
+# The fastest lerobot-train settings on a 2-core machine (docs/mxt_plus.md, "Workers and threads").
+NUM_WORKERS = 2
+TRAIN_ENV = {"OMP_NUM_THREADS": "1"}
 UNBOUNDED_STEPS = 10_000_000  # lerobot-train's --steps; the wall-clock budget stops the run first
 POLICY_ARGS = {
     "mxt_plus": ["--policy.type=mxt_plus"],
@@ -63,14 +67,23 @@ def _train(policy: str, data: Path, out: Path, minutes: float, checkpoint_every:
         return json.loads(record_path.read_text())
     shutil.rmtree(out, ignore_errors=True)  # an interrupted run restarts: its budget is wall-clock time
     command = lerobot_train_command(
-        data, out, POLICY_ARGS[policy], UNBOUNDED_STEPS, BATCH_SIZE, save_freq=checkpoint_every, seed=TRAIN_SEED
+        data,
+        out,
+        POLICY_ARGS[policy],
+        UNBOUNDED_STEPS,
+        BATCH_SIZE,
+        num_workers=NUM_WORKERS,
+        save_freq=checkpoint_every,
+        seed=TRAIN_SEED,
     )
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
     with log.open("w") as stream:
         stream.write("$ " + " ".join(command) + "\n")
         stream.flush()
-        process = subprocess.Popen(command, stdout=stream, stderr=subprocess.STDOUT, start_new_session=True)
+        process = subprocess.Popen(
+            command, stdout=stream, stderr=subprocess.STDOUT, start_new_session=True, env=os.environ | TRAIN_ENV
+        )
         try:
             process.wait(timeout=minutes * 60)
             raise RuntimeError(f"lerobot-train ended before its budget (status {process.returncode}); see {log}")
