@@ -109,7 +109,7 @@ def _spread(steps: list[str], points: int) -> list[str]:
 def _evaluate(checkpoint: Path, embodiment: str, task: str, episodes: int, out: Path, log: Path) -> dict:
     from lerobot_egox.commands import lerobot_eval_command, run_command
     from lerobot_egox.experiment.plans import EVAL_SEED
-    from lerobot_egox.experiment.results import episode_metrics, mean_interval, wilson_interval
+    from lerobot_egox.experiment.results import eval_summary
 
     info = out / "eval_info.json"
     if not info.exists():
@@ -118,16 +118,7 @@ def _evaluate(checkpoint: Path, embodiment: str, task: str, episodes: int, out: 
             checkpoint, out, embodiment, task, variant="id", n_episodes=episodes, batch_size=2, seed=EVAL_SEED
         )
         run_command(command, log=log)
-    successes, scores, _ = episode_metrics(info)
-    n = len(successes)
-    return {
-        "success_rate": sum(successes) / n,
-        "ci95": list(wilson_interval(sum(successes), n)),
-        "score": sum(scores) / n,
-        "score_ci95": mean_interval(scores),
-        "n_episodes": n,
-        "eval_seed": EVAL_SEED,
-    }
+    return eval_summary(info)[0]
 
 
 def main() -> None:

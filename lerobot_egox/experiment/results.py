@@ -57,17 +57,12 @@ def episode_metrics(eval_info: Path) -> tuple[list[bool], list[float], list[str]
     return successes, scores, videos
 
 
-def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
-    """The results row of a done eval stage; its rollout video is copied to ``<root>/videos``."""
-    successes, scores, videos = episode_metrics(root / stage.output / "eval_info.json")
+def eval_summary(eval_info: Path) -> tuple[dict, list[str]]:
+    """Success rate with its Wilson interval, mean score with its t interval, episodes and seeds of one
+    ``lerobot-eval`` run (evaluated from ``EVAL_SEED``), and its rollout video paths."""
+    successes, scores, videos = episode_metrics(eval_info)
     n = len(successes)
-    policy = stages[stage.inputs[0]]
-    info = stage.info
-    row = {
-        "embodiment": info["embodiment"],
-        "task": info["task"],
-        "variant": info["variant"],
-        "method": info["method"],
+    summary = {
         "success_rate": sum(successes) / n,
         "ci95": list(wilson_interval(sum(successes), n)),
         "score": sum(scores) / n,
@@ -75,6 +70,21 @@ def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
         "n_episodes": n,
         "seed": EVAL_SEED,
         "episode_seeds": [EVAL_SEED + i for i in range(n)],
+    }
+    return summary, videos
+
+
+def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
+    """The results row of a done eval stage; its rollout video is copied to ``<root>/videos``."""
+    summary, videos = eval_summary(root / stage.output / "eval_info.json")
+    policy = stages[stage.inputs[0]]
+    info = stage.info
+    row = {
+        "embodiment": info["embodiment"],
+        "task": info["task"],
+        "variant": info["variant"],
+        "method": info["method"],
+        **summary,
         "checkpoint": policy.checkpoint,
         "training_steps": policy.info["steps"],
         "video": None,

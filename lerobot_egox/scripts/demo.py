@@ -17,7 +17,7 @@ from pathlib import Path
 
 from lerobot_egox.commands import lerobot_eval_command, lerobot_train_command, run_command
 from lerobot_egox.experiment.plans import EVAL_SEED
-from lerobot_egox.experiment.results import episode_metrics, wilson_interval
+from lerobot_egox.experiment.results import eval_summary
 from lerobot_egox.scripts import collect, validate, viz
 
 
@@ -68,13 +68,13 @@ def main(argv: list[str] | None = None) -> int:
             policy_path, eval_dir, args.embodiment, args.task, n_episodes=args.eval_episodes, seed=EVAL_SEED
         )
     )
-    successes, scores, videos = episode_metrics(eval_dir / "eval_info.json")
-    low, high = wilson_interval(sum(successes), len(successes))
+    summary, videos = eval_summary(eval_dir / "eval_info.json")
+    low, high = summary["ci95"]
     print(
         f"\nEgoX demo done: data {data}, rerun recording {root / f'{name}_episode0.rrd'}, policy {train_dir}.\n"
-        f"After {args.steps} training steps, success {sum(successes)}/{len(successes)} = "
-        f"{100 * sum(successes) / len(successes):.0f}% (95% Wilson interval {100 * low:.0f}-{100 * high:.0f}%), "
-        f"mean task score {sum(scores) / len(scores):.2f}, on evaluation seeds from {EVAL_SEED} (never collected).\n"
+        f"After {args.steps} training steps: success {100 * summary['success_rate']:.0f}% over "
+        f"{summary['n_episodes']} episodes (95% Wilson interval {100 * low:.0f}-{100 * high:.0f}%), mean task score "
+        f"{summary['score']:.2f}, on evaluation seeds from {EVAL_SEED} (never collected).\n"
         f"Rollout videos: {Path(videos[0]).parent if videos else eval_dir / 'videos'}"
     )
     return 0
