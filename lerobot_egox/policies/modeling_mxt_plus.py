@@ -228,11 +228,10 @@ class LatentCenter(nn.Module):
         if latents.shape[0] == 0:
             return
         batch_mean = latents.mean(0)
-        if bool(self.initialised):
-            self.mean.mul_(momentum).add_(batch_mean, alpha=1.0 - momentum)
-        else:
-            self.mean.copy_(batch_mean)
-            self.initialised.fill_(True)
+        # torch.where, not a Python branch on the flag: no host synchronisation in the training step.
+        moved = momentum * self.mean + (1.0 - momentum) * batch_mean
+        self.mean.copy_(torch.where(self.initialised, moved, batch_mean))
+        self.initialised.fill_(True)
 
 
 def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:

@@ -198,12 +198,19 @@ def test_dreaming_targets_are_centred_by_the_running_teacher_mean(two_embodiment
     assert norms.std() > 1e-3 * norms.mean()
     second = policy._dream_targets("xarm7", batch, rows)
     torch.testing.assert_close(second, raw - raw[valid].mean(0), atol=ATOL, rtol=0)
-    momentum = policy.config.dream_center_momentum
     torch.testing.assert_close(center.mean, raw[valid].mean(0), atol=ATOL, rtol=0)  # same batch: same mean
+    # Another batch moves the centre by the momentum toward its latents' mean ...
+    other = {**batch, layout.STATE_KEY: batch[layout.STATE_KEY] + 1.0}
+    previous = center.mean.clone()
+    other_raw = policy._dream_targets("xarm7", other, rows) + previous
+    momentum = policy.config.dream_center_momentum
+    expected = momentum * previous + (1.0 - momentum) * other_raw[valid].mean(0)
+    assert not torch.allclose(other_raw[valid].mean(0), previous, atol=1e-3)
+    torch.testing.assert_close(center.mean, expected, atol=ATOL, rtol=0)
+    # ... and evaluation does not move it.
     policy.eval()
-    policy._dream_targets("xarm7", {**batch, layout.STATE_KEY: batch[layout.STATE_KEY] + 1.0}, rows)
-    torch.testing.assert_close(center.mean, raw[valid].mean(0), atol=ATOL, rtol=0)  # evaluation does not move it
-    assert 0.0 < momentum < 1.0
+    policy._dream_targets("xarm7", other, rows)
+    torch.testing.assert_close(center.mean, expected, atol=ATOL, rtol=0)
 
 
 def test_random_shift_crops_each_image_at_its_own_integer_offset():
