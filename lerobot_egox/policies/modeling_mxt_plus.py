@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
+from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import EmbodimentSpec, embodiment_by_id, get_embodiment
@@ -468,7 +469,14 @@ class MXTPlusPolicy(PreTrainedPolicy):
         return policy
 
     def get_optim_params(self) -> list[dict]:
-        return [{"params": [p for p in self.parameters() if p.requires_grad]}]
+        """One parameter group of the trainable parameters (the EMA teachers are not), asking for torch's fused
+        optimizer kernels where the parameters' device has them: on CPU the fused AdamW step is about 5x faster than
+        the per-tensor default, about a tenth of the whole training step (benchmarks/bench_policies.py)."""
+        params = [p for p in self.parameters() if p.requires_grad]
+        group: dict[str, Any] = {"params": params}
+        if params and params[0].device.type in _get_fused_kernels_supported_devices():
+            group["fused"] = True
+        return [group]
 
     def train(self, mode: bool = True) -> MXTPlusPolicy:
         super().train(mode)

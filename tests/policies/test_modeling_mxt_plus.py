@@ -162,6 +162,32 @@ def test_ema_teacher_moves_by_the_decay_and_gets_no_gradient(two_embodiment_data
         torch.testing.assert_close(t_new, 0.9 * t_old + 0.1 * s_new, atol=1e-6, rtol=0)
 
 
+def test_optimizer_groups_take_the_trainable_parameters_with_fused_kernels(two_embodiment_dataset):
+    """The policy's preset optimizer (LeRobot's AdamW config) runs torch's fused CPU kernel on every trainable
+    parameter and none of the EMA teachers', and steps like the per-tensor AdamW."""
+    policy = build_policy(two_embodiment_dataset).train()
+    (group,) = policy.get_optim_params()
+    assert group["fused"] is True
+    teacher_ids = {id(p) for p in policy.teachers.parameters()}
+    trainable = [p for p in policy.parameters() if id(p) not in teacher_ids]
+    assert {id(p) for p in group["params"]} == {id(p) for p in trainable}
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    reference_params = [p.detach().clone().requires_grad_(True) for p in group["params"]]
+    preset = policy.config.get_optimizer_preset()
+    reference = torch.optim.AdamW(
+        reference_params, lr=preset.lr, betas=preset.betas, eps=preset.eps, weight_decay=preset.weight_decay
+    )
+    assert not reference.param_groups[0]["fused"]
+    loss, _ = policy.forward(_mixed_batch(policy, two_embodiment_dataset))
+    loss.backward()
+    for ref, param in zip(reference_params, group["params"], strict=True):
+        ref.grad = None if param.grad is None else param.grad.clone()
+    optimizer.step()
+    reference.step()
+    for ref, param in zip(reference_params, group["params"], strict=True):
+        torch.testing.assert_close(param.detach(), ref.detach(), atol=1e-6, rtol=1e-5)
+
+
 def test_training_lowers_action_and_dream_losses(two_embodiment_dataset):
     policy = build_policy(two_embodiment_dataset).train()
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
