@@ -87,12 +87,17 @@ class MXTPlusConfig(PreTrainedConfig):
     frames. ``embodiment_loss_weights`` multiplies on top.
     """
 
+    # Observation frames per sample; MXT+ reads one.
     n_obs_steps: int = 1
+    # Actions predicted per query, at the EgoX fps.
     chunk_size: int = 30
+    # Actions of each predicted chunk executed before the policy is queried again.
     n_action_steps: int = 10
+    # ACT's temporal ensembling weight (query every step, n_action_steps=1); null executes chunks.
     temporal_ensemble_coeff: float | None = None
 
-    # State and action are normalised inside the policy, per embodiment, over valid dimensions only.
+    # LeRobot's normaliser: images by mean/std; state and action pass through, since the policy normalises them per
+    # embodiment over valid dimensions only.
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.MEAN_STD,
@@ -101,52 +106,80 @@ class MXTPlusConfig(PreTrainedConfig):
         }
     )
 
-    # Size preset: "small" (fast on CPU), "medium" (finer image grid, width 128) or "paper" (ResNet18-class, width 192).
+    # Size preset: small (fast on CPU), medium (12x12 image grid, width 128) or paper (ResNet18 to layer3, width
+    # 192); the size fields below left unset take its values.
     preset: str = "small"
-    # Size fields left unset take the preset's value.
+    # Image backbone, trained from scratch: small_cnn (6x6 grid at 96x96), small_cnn_fine (12x12) or resnet18;
+    # unset: the preset's.
     image_backbone: str | None = None
+    # Token width of tokenizers, trunk and latents; unset: the preset's.
     dim_model: int | None = None
+    # Attention heads of aggregators and trunk; unset: the preset's.
     n_heads: int | None = None
+    # Hidden width of the trunk's feed-forward layers; unset: the preset's.
     dim_feedforward: int | None = None
+    # Transformer encoder layers of the trunk; unset: the preset's.
     n_encoder_layers: int | None = None
+    # Transformer decoder layers of the trunk; unset: the preset's.
     n_decoder_layers: int | None = None
+    # Tokens the image tokenizer aggregates the feature map into; unset: the preset's.
     n_image_tokens: int | None = None
+    # Tokens each state-slot tokenizer aggregates its dimensions into; unset: the preset's.
     n_state_tokens: int | None = None
+    # Trunk output tokens, read by every action and dreaming expert; unset: the preset's.
     n_output_tokens: int | None = None
+    # Hidden width of the MLP action and dreaming experts; unset: the preset's.
     expert_hidden_dim: int | None = None
+    # Dropout of attention and feed-forward layers.
     dropout: float = 0.1
-    # Training-only image augmentation: "random_shift" pads by random_shift_pixels (edge replicate) and crops back
-    # at a random integer offset per sample (DrQ); inference never augments.
+    # Training-only image augmentation: random_shift pads by random_shift_pixels (edge replicate) and crops back at a
+    # random integer offset per sample (DrQ); none turns it off; inference never augments.
     image_augmentation: str = "random_shift"
+    # Largest shift of random_shift, in pixels per axis.
     random_shift_pixels: int = 4
-    shared_image_backbone: bool = False
+    # How a missing observation modality enters the trunk: mask excludes its tokens by a boolean attention mask,
+    # placeholder replaces them by a learned token.
     missing_modality: str = "mask"
+    # Whether the embodiment latent of A_e enters the trunk as a token; latent dreaming needs it.
     embodiment_token: bool = True
 
-    # Embodiments with tokenizers and experts; filled from the dataset's per-embodiment statistics.
+    # Embodiments with tokenizers and experts; filled from the training dataset's per-embodiment statistics, and
+    # extended when finetuning on a dataset with a new embodiment.
     embodiments: list[str] = field(default_factory=list)
+    # Action loss weight per slot, keyed by slot (right_ee_pose) or <embodiment>.<slot>; unlisted slots weigh 1
+    # .
     action_loss_weights: dict[str, float] = field(default_factory=dict)
-    # Balance of the training mixture across embodiments: 0 frame-uniform, 1 every embodiment alike.
+    # Balance of the training mixture across embodiments: 0 weighs every frame alike, 1 every embodiment alike
+    # whatever its number of frames.
     mixture_balance: float = 1.0
+    # Loss weight per embodiment, multiplying the mixture weight; unlisted embodiments weigh 1.
     embodiment_loss_weights: dict[str, float] = field(default_factory=dict)
 
+    # Embodiment dreaming: predict future embodiment latents from the trunk output.
     dreaming: bool = True
     # Future frame offsets K whose embodiment latents the dreaming expert predicts.
     dream_offsets: list[int] = field(default_factory=lambda: [5, 10])
+    # What A_e reads: image, robot_joints, ee_joints.
     dream_sources: list[str] = field(default_factory=lambda: [DREAM_IMAGE_SOURCE, *DREAM_STATE_SOURCES])
+    # latent: centred EMA-teacher latents of A_e; state: the future normalised joint state.
     dream_target: str = "latent"
+    # Weight lambda_dream of the dreaming loss.
     dream_loss_weight: float = 0.5
-    # Per-embodiment dreaming loss weights (lambda_dream^e), overriding dream_loss_weight for those embodiments.
+    # Per-embodiment dreaming loss weights, overriding dream_loss_weight for those embodiments.
     dream_loss_weights: dict[str, float] = field(default_factory=dict)
+    # Weight beta of the smooth-L1 between predicted and target latent norms in the dreaming loss.
     dream_beta: float = 0.1
-    # Latent targets are centred by a running mean of the teacher's latents (as DINO centres its teacher), so the
-    # cosine compares what differs between frames rather than the latents' common component.
+    # Momentum of the running mean of the teacher's latents subtracted from the targets (as DINO centres its
+    # teacher), so the cosine compares what differs between frames.
     dream_center_momentum: float = 0.9
-    # EMA teacher decay alpha: teacher <- alpha * teacher + (1 - alpha) * student after each optimizer step.
+    # EMA teacher decay alpha: teacher <- alpha * teacher + (1 - alpha) * student after each step.
     ema_decay: float = 0.99
 
+    # AdamW learning rate of the policy's training preset.
     optimizer_lr: float = 3e-4
+    # AdamW weight decay of the policy's training preset.
     optimizer_weight_decay: float = 1e-4
+    # Gradient-norm clip of the policy's training preset.
     optimizer_grad_clip_norm: float = 10.0
 
     def __post_init__(self) -> None:
@@ -257,6 +290,7 @@ class MXTConfig(MXTPlusConfig):
     """MXT: the same model as MXT+ without embodiment dreaming (no dream experts, no EMA teachers, no future
     observations loaded)."""
 
+    # MXT never dreams; use --policy.type=mxt_plus for dreaming.
     dreaming: bool = False
 
     def __post_init__(self) -> None:

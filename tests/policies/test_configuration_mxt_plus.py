@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
+from draccus.wrappers import docstring
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_policy_config
 
 from lerobot_egox.policies.configuration_mxt_plus import PRESETS, MXTConfig, MXTPlusConfig
+
+PRETRAINED_FIELDS = {f.name for f in dataclasses.fields(PreTrainedConfig)}
 
 
 def test_both_types_resolve_to_their_config_and_policy_classes():
@@ -68,3 +73,16 @@ def test_optimizer_preset_follows_the_config():
     config = make_policy_config("mxt_plus", device="cpu", optimizer_lr=1e-4, optimizer_grad_clip_norm=3.0)
     preset = config.get_optimizer_preset()
     assert preset.lr == 1e-4 and preset.grad_clip_norm == 3.0
+
+
+@pytest.mark.parametrize("config_class", [MXTPlusConfig, MXTConfig])
+def test_every_field_has_help_text(config_class):
+    """``lerobot-train --policy.type=mxt_plus --help`` shows draccus's help text of each field (the comment above
+    it; draccus appends the default)."""
+    own = [f for f in dataclasses.fields(config_class) if f.name not in PRETRAINED_FIELDS]
+    assert len(own) > 30
+    for f in own:
+        text = docstring.get_preferred_help_text(docstring.get_attribute_docstring(config_class, f.name)) or ""
+        assert len(text.split()) >= 4, f"{config_class.__name__}.{f.name} has no help text: {text!r}"
+        if f.default is None and f.name in PRESETS["small"]:
+            assert "unset: the preset's" in text, f"{f.name}'s help does not say that unset takes the preset's"
