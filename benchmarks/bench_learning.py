@@ -4,10 +4,12 @@ For each target (embodiment:task, ``id`` variant): collects expert demos with ``
 trains each policy with the stock ``lerobot-train`` at batch 32 (2 workers, 1 torch thread) for a fixed
 wall-clock budget (checkpoints every ``--checkpoint-every`` steps; the run is stopped when the budget is spent),
 then evaluates ``--curve-points`` checkpoints spread over the run, the last included, with the stock
-``lerobot-eval`` on seeds from 100,000 (never used for collection). Prints, per policy and checkpoint: steps,
-samples seen, success rate with its 95% Wilson interval and the mean task score; writes ``results.json`` under
-``--out``. Policies train one after the other, never side by side, so each gets the machine alike. Stages already
-done under ``--out`` are skipped.
+``lerobot-eval`` on seeds from 100,000 (never used for collection). ``--fit-check`` also evaluates the last
+checkpoint on the collection seeds (the demonstrated scenes): success there but not on new seeds points at data,
+failure on both at what the policy learned from its demos (capacity, samples seen, chunking, control). Prints, per
+policy and checkpoint: steps, samples seen, success rate with its 95% Wilson interval and the mean task score;
+writes ``results.json`` under ``--out``. Policies train one after the other, never side by side, so each gets the
+machine alike. Stages already done under ``--out`` are skipped.
 
     .venv/bin/python benchmarks/bench_learning.py --targets xarm7:sort,z1:scoop --demos 50 --minutes 60
 """
@@ -106,22 +108,23 @@ def _spread(steps: list[str], points: int) -> list[str]:
     return sorted({steps[round((len(steps) - 1) * (i + 1) / points)] for i in range(points)}, key=int)
 
 
-def _evaluate(checkpoint: Path, embodiment: str, task: str, episodes: int, out: Path, log: Path) -> dict:
+def _evaluate(checkpoint: Path, embodiment: str, task: str, episodes: int, seed: int, out: Path, log: Path) -> dict:
     from lerobot_egox.commands import lerobot_eval_command, run_command
-    from lerobot_egox.experiment.plans import EVAL_SEED
     from lerobot_egox.experiment.results import eval_summary
 
     info = out / "eval_info.json"
     if not info.exists():
         shutil.rmtree(out, ignore_errors=True)  # lerobot-eval refuses an existing output dir
         command = lerobot_eval_command(
-            checkpoint, out, embodiment, task, variant="id", n_episodes=episodes, batch_size=2, seed=EVAL_SEED
+            checkpoint, out, embodiment, task, variant="id", n_episodes=episodes, batch_size=2, seed=seed
         )
         run_command(command, log=log)
     return eval_summary(info)[0]
 
 
 def main() -> None:
+    from lerobot_egox.experiment.plans import COLLECT_SEED, EVAL_SEED
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--targets", default="xarm7:sort,z1:scoop", help="comma-separated EMBODIMENT:TASK")
     parser.add_argument("--policies", default="mxt_plus,act", help=f"comma-separated, of {sorted(POLICY_ARGS)}")
@@ -130,12 +133,15 @@ def main() -> None:
     parser.add_argument("--checkpoint-every", type=int, default=500, help="steps")
     parser.add_argument("--curve-points", type=int, default=3, help="checkpoints evaluated per run")
     parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument(
+        "--fit-check", action="store_true", help="also evaluate the last checkpoint on the collection seeds"
+    )
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_learning"))
     args = parser.parse_args()
 
     out = args.out.absolute()
     rows = []
-    print(f"{'target':<12} {'policy':<9} {'step':>6} {'samples':>8} {'success % (95% CI)':>20} {'score':>6}")
+    print(f"{'target':<12} {'policy':<9} {'step':>6} {'samples':>8} {'success % (95% CI)':>20} {'score':>6} eval seeds")
     for target in args.targets.split(","):
         embodiment, task = target.split(":")
         data = out / "data" / f"{embodiment}_{task}_{args.demos}"
@@ -146,26 +152,32 @@ def main() -> None:
             record = _train(
                 policy, data, train_dir, args.minutes, args.checkpoint_every, out / "logs" / f"train_{name}.log"
             )
-            for folder in _spread(record["checkpoints"], args.curve_points):
+            evaluations = [(folder, EVAL_SEED) for folder in _spread(record["checkpoints"], args.curve_points)]
+            if args.fit_check:
+                evaluations.append((record["checkpoints"][-1], COLLECT_SEED))
+            for folder, seed in evaluations:
                 step = int(folder)
                 checkpoint = train_dir / "checkpoints" / folder / "pretrained_model"
-                eval_dir = out / "eval" / f"{name}_{folder}"
+                seen = "" if seed == EVAL_SEED else "_collection_seeds"
+                eval_dir = out / "eval" / f"{name}_{folder}{seen}"
                 result = _evaluate(
                     checkpoint,
                     embodiment,
                     task,
-                    args.eval_episodes,
+                    min(args.eval_episodes, args.demos) if seen else args.eval_episodes,
+                    seed,
                     eval_dir,
                     out / "logs" / f"eval_{eval_dir.name}.log",
                 )
                 row = {"target": target, "policy": policy, "demos": args.demos, "minutes": args.minutes}
                 row |= {"step": step, "samples": step * BATCH_SIZE, "train_wall_s": record["wall_s"], **result}
+                row["eval_seeds"] = "collection" if seen else "held_out"
                 rows.append(row)
                 low, high = result["ci95"]
                 print(
                     f"{target:<12} {policy:<9} {step:>6} {step * BATCH_SIZE:>8} "
                     f"{100 * row['success_rate']:>6.0f} ({100 * low:>3.0f}-{100 * high:>3.0f}){'':>6} "
-                    f"{row['score']:>6.3f}",
+                    f"{row['score']:>6.3f} {row['eval_seeds']}",
                     flush=True,
                 )
                 (out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
