@@ -119,7 +119,7 @@ def _evaluate(checkpoint: Path, embodiment: str, task: str, episodes: int, seed:
             checkpoint, out, embodiment, task, variant="id", n_episodes=episodes, batch_size=2, seed=seed
         )
         run_command(command, log=log)
-    return eval_summary(info)[0]
+    return eval_summary(info, seed)[0]
 
 
 def main() -> None:

@@ -57,9 +57,10 @@ def episode_metrics(eval_info: Path) -> tuple[list[bool], list[float], list[str]
     return successes, scores, videos
 
 
-def eval_summary(eval_info: Path) -> tuple[dict, list[str]]:
+def eval_summary(eval_info: Path, seed: int = EVAL_SEED) -> tuple[dict, list[str]]:
     """Success rate with its Wilson interval, mean score with its t interval, episodes and seeds of one
-    ``lerobot-eval`` run (evaluated from ``EVAL_SEED``), and its rollout video paths."""
+    ``lerobot-eval`` run evaluated with ``--seed=seed`` (its ``eval_info.json`` does not record seeds), and its
+    rollout video paths."""
     successes, scores, videos = episode_metrics(eval_info)
     n = len(successes)
     summary = {
@@ -68,8 +69,8 @@ def eval_summary(eval_info: Path) -> tuple[dict, list[str]]:
         "score": sum(scores) / n,
         "score_ci95": mean_interval(scores),
         "n_episodes": n,
-        "seed": EVAL_SEED,
-        "episode_seeds": [EVAL_SEED + i for i in range(n)],
+        "seed": seed,
+        "episode_seeds": [seed + i for i in range(n)],
     }
     return summary, videos
 
