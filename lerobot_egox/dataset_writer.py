@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_egox import geometry, layout
+from lerobot_egox.egox_meta import build_egox_meta
 from lerobot_egox.embodiments import EmbodimentSpec, get_embodiment
 from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.statistics import RunningStats
@@ -244,17 +245,7 @@ class EgoXDatasetWriter:
 
     def egox_meta(self) -> dict:
         """The ``meta/egox.json`` content for what has been written so far."""
-        return {
-            "egox_schema": layout.SCHEMA_VERSION,
-            "robot_type": layout.ROBOT_TYPE,
-            "fps": layout.FPS,
-            "image_size": list(self.image_size),
-            "frame_convention": layout.FRAME_CONVENTION,
-            "layout": layout.layout_description(),
-            "embodiments": {name: get_embodiment(name).describe() for name in sorted(self._episodes)},
-            "episodes": self._episodes,
-            "sources": [{"source": self.source, "settings": self.settings}],
-        }
+        return build_egox_meta(self.image_size, self._episodes, [{"source": self.source, "settings": self.settings}])
 
     def finalize(self) -> Path:
         """Finish the dataset, add per-embodiment statistics and ``meta/egox.json``, and move it onto ``root``."""

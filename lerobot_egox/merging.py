@@ -1,4 +1,9 @@
-"""Merging EgoX datasets with LeRobot's own aggregation, keeping ``meta/egox.json`` (which LeRobot's merge drops)."""
+"""Merging EgoX datasets with LeRobot's own aggregation, writing the ``meta/egox.json`` that LeRobot's merge drops.
+
+Inputs straight out of stock ``lerobot-edit-dataset`` operations are accepted: what those drop (per-embodiment
+statistics, ``meta/egox.json``) is not needed from the inputs, because the merged dataset's per-embodiment statistics
+and ``meta/egox.json`` are recomputed from its data (:func:`lerobot_egox.repair.write_derived_meta`).
+"""
 
 from __future__ import annotations
 
@@ -7,50 +12,29 @@ import shutil
 import uuid
 from pathlib import Path
 
-from lerobot_egox import layout
 from lerobot_egox.dataset_writer import publish
+from lerobot_egox.egox_meta import image_size, recorded_sources
 from lerobot_egox.errors import EgoXDataError
-from lerobot_egox.validation import describe_error, validate_dataset
+from lerobot_egox.repair import check_repairable, write_derived_meta
+from lerobot_egox.validation import INFO_FILE, describe_error
 
 
-def merged_egox_meta(metas: list[dict], roots: list[Path] | None = None) -> dict:
-    """The ``meta/egox.json`` of a merge: union of embodiments, summed episode counts, all sources.
-    Raises :class:`EgoXDataError` naming each dataset's image size (of ``roots``, when given) if they differ."""
-    sizes = [tuple(meta["image_size"]) for meta in metas]
+def _check_image_sizes(roots: list[Path]) -> None:
+    """Raise :class:`EgoXDataError` naming each dataset's image size if they differ."""
+    sizes = [image_size(json.loads((root / INFO_FILE).read_text())) for root in roots]
     if len(set(sizes)) != 1:
-        names = [str(root) for root in roots] if roots else [f"dataset {i}" for i in range(len(metas))]
-        listing = ", ".join(f"{name} is {list(size)}" for name, size in zip(names, sizes, strict=True))
+        listing = ", ".join(f"{root} is {list(size)}" for root, size in zip(roots, sizes, strict=True))
         raise EgoXDataError(f"image sizes differ ({listing}); convert to one size first", field="image_size")
-    merged = dict(metas[0], embodiments={}, episodes={}, sources=[])
-    for meta in metas:
-        merged["embodiments"].update(meta["embodiments"])
-        for name, counts in meta["episodes"].items():
-            total = merged["episodes"].setdefault(name, {"episodes": 0, "frames": 0})
-            total["episodes"] += counts["episodes"]
-            total["frames"] += counts["frames"]
-        merged["sources"].extend(meta["sources"])
-    return merged
-
-
-def _checked_egox_meta(root: Path) -> dict:
-    """``root``'s ``meta/egox.json`` once ``egox-validate``'s checks pass on it, else :class:`EgoXDataError`."""
-    violations = validate_dataset(root)
-    if violations:
-        more = f" (and {len(violations) - 1} more)" if len(violations) > 1 else ""
-        raise EgoXDataError(
-            f"not a valid EgoX dataset: {violations[0]}{more}; `egox-validate --root {root}` lists every problem",
-            file=str(root),
-        )
-    return json.loads((root / layout.EGOX_META_FILE).read_text())
 
 
 def merge_datasets(roots: list[str | Path], out_root: str | Path, repo_id: str | None = None) -> Path:
     """Merge EgoX datasets into ``out_root`` with ``lerobot.datasets.aggregate.aggregate_datasets``.
 
-    Every input is validated first (``egox-validate``'s checks); any problem raises :class:`EgoXDataError` naming
-    the dataset root and what is wrong. Per-embodiment statistics merge exactly through LeRobot's aggregation (see
-    :mod:`lerobot_egox.statistics`); the result is written to a staging directory and renamed onto ``out_root``
-    when complete, so a failure, an interruption included, leaves nothing under ``out_root``.
+    Every input is validated first (``egox-validate``'s checks); any problem the merge cannot restore raises
+    :class:`EgoXDataError` naming the dataset root and what is wrong. The merged per-embodiment statistics and
+    ``meta/egox.json`` (listing every input's sources) are recomputed from the merged data; the result is written to
+    a staging directory and renamed onto ``out_root`` when complete, so a failure, an interruption included, leaves
+    nothing under ``out_root``.
     """
     from lerobot.datasets.aggregate import aggregate_datasets
 
@@ -60,8 +44,10 @@ def merge_datasets(roots: list[str | Path], out_root: str | Path, repo_id: str |
         raise EgoXDataError("no datasets to merge", file=str(out_root))
     if out_root.exists():
         raise EgoXDataError("already exists; merge into a new directory", file=str(out_root))
-    metas = [_checked_egox_meta(root) for root in roots]
-    merged_meta = merged_egox_meta(metas, roots)
+    for root in roots:
+        check_repairable(root)
+    _check_image_sizes(roots)
+    sources = [source for root in roots for source in recorded_sources(root)]
     out_root.parent.mkdir(parents=True, exist_ok=True)
     staging = out_root.parent / f".{out_root.name}.partial-{uuid.uuid4().hex[:8]}"
     try:
@@ -71,7 +57,7 @@ def merge_datasets(roots: list[str | Path], out_root: str | Path, repo_id: str |
             roots=roots,
             aggr_root=staging,
         )
-        (staging / layout.EGOX_META_FILE).write_text(json.dumps(merged_meta, indent=2))
+        write_derived_meta(staging, sources)
         publish(staging, out_root, overwrite=False)
     except BaseException as err:  # an interruption included: nothing may stay beside --out
         shutil.rmtree(staging, ignore_errors=True)

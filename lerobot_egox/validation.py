@@ -7,10 +7,14 @@ Every violation names the file, the episode and frame where known, and the field
 2. counts agree: ``info.json`` totals, ``meta/episodes`` rows and ranges, the data parquet rows, ``meta/egox.json``;
 3. data rows are in episode order with finite timestamps that follow the fps;
 4. every video file referenced by ``meta/episodes`` exists and decodes at each episode's first and last frame;
-5. statistics are finite and shaped like their feature;
+5. statistics are finite and shaped like their feature, and the per-embodiment ones equal those of the data;
 6. the EgoX contract, row by row (masks, masked zeros, finiteness, rotations, embodiment ids);
 7. when all of that passes, the stock ``LeRobotDataset`` loads the dataset and reads its first and last frame;
    any exception it raises is reported, so nothing this module misses reaches a training run.
+
+``meta/egox.json`` may be missing (stock LeRobot tools drop it): its facts are then taken from the data. A
+violation that :mod:`lerobot_egox.repair` fixes (per-embodiment statistics or ``meta/egox.json`` that a stock tool
+dropped or left stale) is marked ``repairable`` and its message names the repair command.
 """
 
 from __future__ import annotations
@@ -28,14 +32,15 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from lerobot_egox import geometry, layout
+from lerobot_egox.egox_meta import INFO_FILE, EpisodeCounts, embodiment_counts, image_size
 from lerobot_egox.embodiments import EMBODIMENTS, embodiment_by_id
+from lerobot_egox.statistics import REPAIR_COMMAND, embodiment_stats, vector_column
 
 ROTATION_TOLERANCE = 1e-3
 TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobotDataset's default ``tolerance_s`` for timestamps and decoded video frames
 VIDEO_SPAN_TOLERANCE_FRAMES = 0.5  # an episode's video span may differ from length / fps by under half a frame
 MAX_MESSAGE_CHARS = 300  # an exception's message is cut to its first line and this many characters
 
-INFO_FILE = "meta/info.json"
 STATS_FILE = "meta/stats.json"
 TASKS_FILE = "meta/tasks.parquet"
 EPISODES_DIR = "meta/episodes"
@@ -62,17 +67,23 @@ VIDEO_COLUMNS = ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
 FRAME_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 REQUIRED_STATS = ("mean", "std", "min", "max")
 VISUAL_DTYPES = ("video", "image")
+# Per-embodiment statistics agree with the data when within these of the recomputed ones (float64 sums in
+# another order, and a JSON round trip).
+STATS_RTOL = 1e-5
+STATS_ATOL = 1e-6
 
 
 @dataclass(frozen=True)
 class Violation:
-    """One breach of the contract. ``episode``/``frame`` are None for dataset-level problems."""
+    """One breach of the contract. ``episode``/``frame`` are None for dataset-level problems; ``repairable`` when
+    :func:`lerobot_egox.repair.repair_dataset` fixes it."""
 
     field: str
     message: str
     episode: int | None = None
     frame: int | None = None
     file: str | None = None
+    repairable: bool = False
 
     def __str__(self) -> str:
         where = [f"{k} {v}" for k, v in (("episode", self.episode), ("frame", self.frame)) if v is not None]
@@ -85,6 +96,12 @@ def describe_error(error: BaseException) -> str:
     lines = str(error).strip().splitlines()
     text = f"{type(error).__name__}: {lines[0] if lines else ''}"
     return text if len(text) <= MAX_MESSAGE_CHARS else text[: MAX_MESSAGE_CHARS - 3] + "..."
+
+
+def _repairable(field: str, message: str, root: Path, file: str) -> Violation:
+    """A violation that restoring the derived metadata fixes, its message naming the command that does it."""
+    command = REPAIR_COMMAND.format(root=root)
+    return Violation(field, f"{message}; restore it with `{command}`", file=file, repairable=True)
 
 
 def _episode_ranges(episodes: np.ndarray) -> str:
@@ -174,11 +191,6 @@ def _check_info_fields(info: dict) -> Iterator[Violation]:
 # The EgoX contract in meta/info.json and meta/egox.json ----------------------------------------------------------
 
 
-def _image_size(info: dict) -> tuple[int, int]:
-    image_shape = tuple(info["features"].get(layout.IMAGE_KEY, {}).get("shape", ()))
-    return image_shape[:2] if len(image_shape) == 3 else layout.DEFAULT_IMAGE_SIZE
-
-
 def _check_info(info: dict) -> Iterator[Violation]:
     file = INFO_FILE
     if info.get("robot_type") != layout.ROBOT_TYPE:
@@ -187,8 +199,8 @@ def _check_info(info: dict) -> Iterator[Violation]:
         yield Violation("fps", f"is {info.get('fps')}, expected {layout.FPS}", file=file)
     features = info["features"]
     image_shape = tuple(features.get(layout.IMAGE_KEY, {}).get("shape", ()))
-    image_size = _image_size(info)
-    expected = layout.features(image_size)
+    size = image_size(info)
+    expected = layout.features(size)
     for key, spec in expected.items():
         if key not in features:
             yield Violation(key, "feature missing", file=file)
@@ -204,57 +216,56 @@ def _check_info(info: dict) -> Iterator[Violation]:
     if len(image_shape) == 3 and image_shape[2] != 3:
         yield Violation(layout.IMAGE_KEY, f"shape {list(image_shape)} is not RGB (H, W, 3)", file=file)
     video_info = features.get(layout.IMAGE_KEY, {}).get("info") or {}
-    for axis, size in (("height", image_size[0]), ("width", image_size[1])):
+    for axis, pixels in (("height", size[0]), ("width", size[1])):
         stored = video_info.get(f"video.{axis}")
-        if stored is not None and stored != size:
-            yield Violation(layout.IMAGE_KEY, f"video {axis} {stored} differs from feature shape {size}", file=file)
+        if stored is not None and stored != pixels:
+            yield Violation(layout.IMAGE_KEY, f"video {axis} {stored} differs from feature shape {pixels}", file=file)
     extra = sorted(set(features) - set(expected) - set(FRAME_COLUMNS))
     if extra:
         yield Violation("features", f"features outside the EgoX layout {extra} (they prevent merging)", file=file)
 
 
-def _check_egox_meta(meta: dict, image_size: tuple[int, int], counts: dict[str, list[int]]) -> Iterator[Violation]:
-    """``meta/egox.json`` against the layout, the image feature and the per-embodiment ``counts`` in the data
-    (``name -> [episodes, frames]``)."""
+def _check_egox_meta(meta: dict, info: dict, counts: EpisodeCounts, root: Path) -> Iterator[Violation]:
+    """``meta/egox.json`` against the layout, ``meta/info.json`` and the per-embodiment ``counts`` in the data.
+    Everything but its schema and layout is derived from the data, so those two alone are not repairable."""
     file = layout.EGOX_META_FILE
     if meta.get("egox_schema") != layout.SCHEMA_VERSION:
         yield Violation("egox_schema", f"is {meta.get('egox_schema')}, expected {layout.SCHEMA_VERSION}", file=file)
-    image = meta.get("image_size")
-    if not isinstance(image, list) or tuple(image) != tuple(image_size):
-        yield Violation("image_size", f"{image} differs from the image feature {list(image_size)}", file=file)
-    if meta.get("fps") != layout.FPS:
-        yield Violation("fps", f"is {meta.get('fps')}, expected {layout.FPS}", file=file)
     if meta.get("layout") != layout.layout_description():
         yield Violation("layout", "slot layout differs from this version of EgoX", file=file)
+    size = list(image_size(info))
+    if meta.get("image_size") != size:
+        yield _repairable("image_size", f"{meta.get('image_size')} differs from the image feature {size}", root, file)
+    if meta.get("fps") != layout.FPS:
+        yield _repairable("fps", f"is {meta.get('fps')}, expected {layout.FPS}", root, file)
     if not isinstance(meta.get("sources"), list):
-        yield Violation("sources", f"is {meta.get('sources')!r}, expected a list of sources", file=file)
+        yield _repairable("sources", f"is {meta.get('sources')!r}, expected a list of sources", root, file)
     embodiments = meta.get("embodiments")
-    if not isinstance(embodiments, dict):
-        yield Violation("embodiments", f"is {embodiments!r}, expected an object by embodiment name", file=file)
-        embodiments = {}
-    unknown = sorted(set(embodiments) - set(EMBODIMENTS))
-    if unknown:
-        yield Violation("embodiments", f"unknown embodiments {unknown}", file=file)
-    undescribed = sorted(set(counts) - set(embodiments))
-    if undescribed:
-        yield Violation("embodiments", f"{undescribed} are in the data but not described", file=file)
+    if not isinstance(embodiments, dict) or sorted(embodiments) != sorted(counts):
+        described = sorted(embodiments) if isinstance(embodiments, dict) else embodiments
+        yield _repairable("embodiments", f"describes {described!r}; the data holds {sorted(counts)}", root, file)
     episodes = meta.get("episodes")
     if not isinstance(episodes, dict):
-        yield Violation("episodes", f"is {episodes!r}, expected an object by embodiment name", file=file)
+        yield _repairable("episodes", f"is {episodes!r}, expected an object by embodiment name", root, file)
         return
     for name in sorted(set(episodes) | set(counts)):
-        actual = counts.get(name, [0, 0])
-        stored = episodes.get(name)
-        if not isinstance(stored, dict):
-            yield Violation(f"episodes.{name}", f"is {stored!r}; the data holds {actual[0]} episodes", file=file)
-            continue
-        for index, unit in enumerate(("episodes", "frames")):
-            if stored.get(unit) != actual[index]:
-                yield Violation(
-                    f"episodes.{name}.{unit}",
-                    f"is {stored.get(unit)!r}; the data holds {actual[index]} {unit} of {name}",
-                    file=file,
-                )
+        actual = counts.get(name, {"episodes": 0, "frames": 0})
+        stored = episodes.get(name) if isinstance(episodes.get(name), dict) else {}
+        for unit in ("episodes", "frames"):
+            if stored.get(unit) != actual[unit]:
+                message = f"is {stored.get(unit)!r}; the data holds {actual[unit]} {unit} of {name}"
+                yield _repairable(f"episodes.{name}.{unit}", message, root, file)
+
+
+def _read_egox_meta(root: Path, found: list[Violation]) -> dict | None:
+    """``meta/egox.json`` when present and readable; None when missing (its facts come from the data) or after
+    recording why it cannot be read."""
+    if not (root / layout.EGOX_META_FILE).is_file():
+        return None
+    unreadable: list[Violation] = []
+    meta = _read_json(root, layout.EGOX_META_FILE, unreadable)
+    found.extend(_repairable(v.field, v.message, root, layout.EGOX_META_FILE) for v in unreadable)
+    return meta
 
 
 # meta/tasks.parquet and meta/episodes ----------------------------------------------------------------------------
@@ -592,52 +603,76 @@ def _stats_shape(spec: dict, statistic: str) -> tuple[int, ...]:
     return tuple(int(n) for n in spec["shape"])
 
 
-def _check_stats(stats: dict, features: dict, embodiments: set[str]) -> Iterator[Violation]:
-    """Statistics of every feature finite and shaped like the feature; the EgoX vectors' entries present, for the
-    whole dataset and for each embodiment in the data."""
+def _entry_problems(key: str, entry: object, spec: dict) -> Iterator[tuple[str, str]]:
+    """``(field, message)`` for every statistic of one ``meta/stats.json`` entry that is not a finite array shaped
+    like the feature ``spec``."""
+    if not isinstance(entry, dict):
+        yield key, f"is {type(entry).__name__}, expected an object of statistics"
+        return
+    names = spec.get("names") if isinstance(spec.get("names"), list) else None
+    for statistic, value in entry.items():
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            yield f"{key}.{statistic}", "is not an array of numbers"
+            continue
+        expected = _stats_shape(spec, statistic)
+        if array.shape != expected:
+            yield f"{key}.{statistic}", f"shape {array.shape}, expected {expected}"
+            continue
+        bad = np.flatnonzero(~np.isfinite(array.reshape(-1)))
+        if len(bad):
+            dims = [names[i] if names and len(names) == array.size else i for i in bad[:5]]
+            more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+            yield f"{key}.{statistic}", f"non-finite at dimensions {dims}{more}"
+
+
+def _differing_stats(stored: dict, derived: dict[str, np.ndarray]) -> list[str]:
+    """The statistics of a per-embodiment entry that differ from those recomputed from the data."""
+    return [
+        statistic
+        for statistic, value in derived.items()
+        if statistic not in stored
+        or not np.allclose(np.asarray(stored[statistic], np.float64), value, rtol=STATS_RTOL, atol=STATS_ATOL)
+    ]
+
+
+def _check_stats(
+    stats: dict, features: dict, derived: dict[str, dict[str, np.ndarray]], compare: bool, root: Path
+) -> Iterator[Violation]:
+    """Statistics of every feature finite and shaped like the feature; the EgoX vectors' entries present; and the
+    per-embodiment entries those of the data: ``derived`` holds them recomputed from the data, compared with the
+    stored ones when ``compare`` (the rows keep the contract, so the recomputed ones mean something)."""
     file = STATS_FILE
+    malformed: set[str] = set()
     for key, entry in stats.items():
         spec = features.get(key.split("@")[0])
         if spec is None:
             continue
-        if not isinstance(entry, dict):
-            yield Violation(key, f"is {type(entry).__name__}, expected an object of statistics", file=file)
-            continue
-        names = spec.get("names") if isinstance(spec.get("names"), list) else None
-        for statistic, value in entry.items():
-            try:
-                array = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError):
-                yield Violation(f"{key}.{statistic}", "is not an array of numbers", file=file)
-                continue
-            expected = _stats_shape(spec, statistic)
-            if array.shape != expected:
-                yield Violation(f"{key}.{statistic}", f"shape {array.shape}, expected {expected}", file=file)
-                continue
-            bad = np.flatnonzero(~np.isfinite(array.reshape(-1)))
-            if len(bad):
-                dims = [names[i] if names and len(names) == array.size else i for i in bad[:5]]
-                more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
-                yield Violation(f"{key}.{statistic}", f"non-finite at dimensions {dims}{more}", file=file)
+        for field, message in _entry_problems(key, entry, spec):
+            malformed.add(key)
+            yield _repairable(field, message, root, file) if "@" in key else Violation(field, message, file=file)
     keys = (*layout.VECTORS, *layout.MASK_KEYS.values())
     for key in keys:
         missing = [s for s in REQUIRED_STATS if s not in (stats.get(key) or {})]
         if missing:
             yield Violation(key, f"statistics {missing} missing (the normaliser needs them)", file=file)
-    for name in sorted(embodiments):
-        for key in keys:
-            if layout.embodiment_stats_key(key, name) not in stats:
-                yield Violation(
-                    layout.embodiment_stats_key(key, name), f"per-embodiment statistics missing for {name}", file=file
-                )
+    stored = {key for key in stats if "@" in key and key.split("@")[0] in keys}
+    for key in sorted(stored - set(derived)):
+        yield _repairable(key, f"statistics of {key.split('@', 1)[1]!r}, which has no frames in the data", root, file)
+    for key in sorted(derived):
+        name = key.split("@", 1)[1]
+        if key not in stats:
+            message = f"per-embodiment statistics missing for {name} (stock delete_episodes and split drop them)"
+            yield _repairable(key, message, root, file)
+        elif compare and key not in malformed:
+            differing = _differing_stats(stats[key], derived[key])
+            if differing:
+                message = f"{differing} differ from those of the {name} frames in the data"
+                yield _repairable(key, message, root, file)
 
 
 # The EgoX contract, row by row -----------------------------------------------------------------------------------
-
-
-def _columns(table: pa.Table, key: str, size: int) -> np.ndarray:
-    column = table.column(key).combine_chunks()
-    return column.flatten().to_numpy(zero_copy_only=False).reshape(-1, size)
 
 
 def _check_vector(
@@ -684,10 +719,10 @@ def _check_vector(
             )
 
 
-def _check_rows(data: list[_DataFile], episode_embodiment: dict[int, int]) -> Iterator[Violation]:
-    """Embodiment ids known and constant per episode; every vector and mask row against the contract.
-    Fills ``episode_embodiment`` (episode -> embodiment id) for the per-embodiment checks."""
+def _check_rows(data: list[_DataFile]) -> Iterator[Violation]:
+    """Embodiment ids known and constant per episode; every vector and mask row against the contract."""
     known_ids = [spec.id for spec in EMBODIMENTS.values()]
+    episode_embodiment: dict[int, int] = {}
     for data_file in data:
         table, file = data_file.table, data_file.file
         episodes = table.column("episode_index").to_numpy()
@@ -710,26 +745,12 @@ def _check_rows(data: list[_DataFile], episode_embodiment: dict[int, int]) -> It
                 )
                 episode_embodiment[int(episode)] = int(emb)
         for vector in layout.VECTORS.values():
-            values = _columns(table, vector.key, vector.size)
-            mask = _columns(table, layout.MASK_KEYS[vector.key], vector.size)
+            values = vector_column(table, vector.key, vector.size)
+            mask = vector_column(table, layout.MASK_KEYS[vector.key], vector.size)
             structural = np.ones_like(mask)
             for emb_id in np.unique(ids[ids >= 0]):
                 structural[ids == emb_id] = embodiment_by_id(emb_id).structural_mask(vector.key)
             yield from _check_vector(vector.key, vector, values, mask, structural, episodes, frames, file)
-
-
-def _embodiment_counts(data: list[_DataFile], episode_embodiment: dict[int, int]) -> dict[str, list[int]]:
-    """``name -> [episodes, frames]`` of every known embodiment in the data."""
-    counts: dict[str, list[int]] = {}
-    for data_file in data:
-        episodes, rows = np.unique(data_file.table.column("episode_index").to_numpy(), return_counts=True)
-        for episode, frames in zip(episodes, rows, strict=True):
-            if episode_embodiment.get(int(episode), -1) >= 0:
-                counts.setdefault(embodiment_by_id(episode_embodiment[int(episode)]).name, [0, 0])[1] += int(frames)
-    for emb_id in episode_embodiment.values():
-        if emb_id >= 0:
-            counts[embodiment_by_id(emb_id).name][0] += 1
-    return counts
 
 
 # The stock loader ------------------------------------------------------------------------------------------------
@@ -769,12 +790,7 @@ def validate_dataset(root: str | Path, *, load_with_lerobot: bool = True) -> lis
     if found:
         return found  # without these fields nothing else can be located
     found.extend(_check_info(info))
-    egox_meta = _read_json(
-        root,
-        layout.EGOX_META_FILE,
-        found,
-        missing="missing (lerobot-edit-dataset merge drops it: merge EgoX datasets with egox-merge)",
-    )
+    egox_meta = _read_egox_meta(root, found)
     stats = _read_json(root, STATS_FILE, found)
     num_tasks = _read_tasks(root, info, found)
     episodes = _read_episodes(root, info, found)
@@ -783,13 +799,14 @@ def validate_dataset(root: str | Path, *, load_with_lerobot: bool = True) -> lis
         if data:
             found.extend(_check_rows_against_episodes(data, episodes, info, num_tasks))
         found.extend(_check_videos(root, info, episodes))
-    episode_embodiment: dict[int, int] = {}
-    found.extend(_check_rows(data, episode_embodiment))
-    counts = _embodiment_counts(data, episode_embodiment)
+    row_violations = list(_check_rows(data))
+    found.extend(row_violations)
+    tables = [data_file.table for data_file in data]
     if stats is not None:
-        found.extend(_check_stats(stats, info["features"], set(counts)))
+        derived = embodiment_stats(tables)
+        found.extend(_check_stats(stats, info["features"], derived, not row_violations and bool(data), root))
     if egox_meta is not None and data:
-        found.extend(_check_egox_meta(egox_meta, _image_size(info), counts))
+        found.extend(_check_egox_meta(egox_meta, info, embodiment_counts(tables), root))
     if load_with_lerobot and not found and episodes is not None:
         found.extend(_check_lerobot_load(root, episodes))
     return found

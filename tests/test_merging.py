@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_egox import layout
+from lerobot_egox.egox_meta import UNRECORDED_SOURCE
 from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.merging import merge_datasets
 from lerobot_egox.scripts.merge import EXIT_INTERRUPTED
@@ -39,6 +40,21 @@ def test_merge_keeps_egox_meta_and_validates(inputs, tmp_path):
     assert validate_dataset(tmp_path / "m") == []
 
 
+def test_merge_derives_what_stock_tools_drop_from_an_input(inputs, tmp_path):
+    """An input without meta/egox.json and per-embodiment statistics (as lerobot-edit-dataset split leaves it)."""
+    a, b = inputs
+    stripped = shutil.copytree(b, tmp_path / "stripped")
+    (stripped / layout.EGOX_META_FILE).unlink()
+    stats_path = stripped / "meta" / "stats.json"
+    stats_path.write_text(json.dumps({k: v for k, v in json.loads(stats_path.read_text()).items() if "@" not in k}))
+    assert merge_main(["--roots", str(a), str(stripped), "--out", str(tmp_path / "m")]) == 0
+    meta = json.loads((tmp_path / "m" / layout.EGOX_META_FILE).read_text())
+    assert meta["episodes"] == {"z1": {"episodes": 2, "frames": 22}, "locoman": {"episodes": 1, "frames": 12}}
+    a_sources = json.loads((a / layout.EGOX_META_FILE).read_text())["sources"]
+    assert meta["sources"] == [*a_sources, UNRECORDED_SOURCE]
+    assert validate_dataset(tmp_path / "m") == []
+
+
 def test_merge_refuses_mixed_image_sizes_and_leaves_nothing(inputs, tmp_path):
     a, _ = inputs
     b = write_synthetic_dataset(tmp_path / "b48", episodes=1, frames=5, image_size=(48, 48))
@@ -57,12 +73,11 @@ def _broken_copy(inputs, tmp_path, damage):
 @pytest.mark.parametrize(
     ("damage", "reason"),
     [
-        (lambda root: (root / layout.EGOX_META_FILE).unlink(), "meta/egox.json: missing"),
-        (lambda root: (root / layout.EGOX_META_FILE).write_text("{"), "meta/egox.json: cannot be read as JSON"),
+        (lambda root: (root / "meta" / "tasks.parquet").unlink(), "meta/tasks.parquet: missing"),
         (lambda root: (root / VIDEO_FILE).write_bytes(b""), "video empty"),
         (lambda root: shutil.rmtree(root / "meta"), "not a LeRobotDataset v3.0 root"),
     ],
-    ids=["egox-json-missing", "egox-json-garbled", "video-empty", "not-a-dataset"],
+    ids=["tasks-missing", "video-empty", "not-a-dataset"],
 )
 def test_a_bad_input_is_one_line_naming_the_dataset(inputs, tmp_path, capsys, damage, reason):
     broken = _broken_copy(inputs, tmp_path, damage)

@@ -123,13 +123,30 @@ def test_dataset_level_problems(two_embodiment_dataset, tmp_path):
     stats = json.loads(stats_path.read_text())
     del stats["action@g1"]
     stats_path.write_text(json.dumps(stats))
-    (root / layout.EGOX_META_FILE).unlink()
     fields = {v.field: v.message for v in validate_dataset(root)}
     assert fields["fps"] == "is 30, expected 15"
     assert "so100" in fields["robot_type"]
     assert fields[layout.STATE_KEY] == "dimension names differ from the EgoX layout"
-    assert "egox-merge" in fields[layout.EGOX_META_FILE]
-    assert fields["action@g1"] == "per-embodiment statistics missing for g1"
+    assert fields["action@g1"] == (
+        "per-embodiment statistics missing for g1 (stock delete_episodes and split drop them); "
+        f"restore it with `egox-validate --root {root} --repair`"
+    )
+
+
+def test_a_missing_egox_meta_is_derived_from_the_data(two_embodiment_dataset, tmp_path):
+    """No stock LeRobot tool copies meta/egox.json; without it the dataset still conforms."""
+    root = copy_of(two_embodiment_dataset, tmp_path)
+    (root / layout.EGOX_META_FILE).unlink()
+    assert validate_dataset(root) == []
+
+
+def test_per_embodiment_statistics_must_be_those_of_the_data(two_embodiment_dataset, tmp_path):
+    """Entries a stock merge carried over from only some inputs (here: counting fewer frames) are stale."""
+    root = copy_of(two_embodiment_dataset, tmp_path)
+    edit_json(root / STATS_FILE, lambda stats: stats[f"{layout.STATE_KEY}@xarm7"].update(count=[45]))
+    (violation,) = validate_dataset(root)
+    assert violation.field == f"{layout.STATE_KEY}@xarm7" and violation.repairable
+    assert violation.message.startswith("['count'] differ from those of the xarm7 frames in the data")
 
 
 def test_not_a_dataset(tmp_path):
@@ -333,6 +350,15 @@ def edit_stats(root, draw, edit):
     return [Expected(STATS_FILE, f"{key}.{statistic}")]
 
 
+def stale_embodiment_stats(root, draw):
+    stats = json.loads((root / STATS_FILE).read_text())
+    key = draw(st.sampled_from(sorted(k for k in stats if "@" in k)))
+    statistic = draw(st.sampled_from(["mean", "std", "min", "max", "count"]))
+    stats[key][statistic] = _first_number_set(stats[key][statistic], 7)
+    (root / STATS_FILE).write_text(json.dumps(stats))
+    return [Expected(STATS_FILE, key, message=f"['{statistic}'] differ from those of the")]
+
+
 def non_finite_stats(root, draw):
     bad = draw(st.sampled_from([float("nan"), float("inf"), float("-inf")]))
     return edit_stats(root, draw, lambda value: _first_number_set(value, bad))
@@ -376,6 +402,7 @@ CORRUPTIONS = {
         drop_info_field,
         non_finite_stats,
         wrong_length_stats,
+        stale_embodiment_stats,
         garble_json,
         truncate_parquet,
     )
