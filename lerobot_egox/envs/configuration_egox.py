@@ -4,12 +4,35 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_egox import layout
 from lerobot_egox.envs.registration import EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS, gym_id
+
+
+def task_group_name(embodiment: str, task: str, variant: str) -> str:
+    """The name ``lerobot-eval`` reports an EgoX env under (``eval_info.json`` ``task_group``, video folders),
+    e.g. ``xarm7_sort_id``."""
+    return f"{embodiment}_{task}_{variant}"
+
+
+def split_task_group_name(name: str) -> tuple[str, str, str]:
+    """(embodiment, task, variant) of a :func:`task_group_name` name; ``ValueError`` for any other name."""
+    groups = {
+        task_group_name(embodiment, task, variant): (embodiment, task, variant)
+        for embodiment, tasks in SIMULATED.items()
+        for task in tasks
+        for variant in VARIANTS
+    }
+    if name not in groups:
+        raise ValueError(
+            f"task group {name!r} does not name an EgoX embodiment, task and variant (e.g. 'xarm7_sort_id'); "
+            "evaluations with lerobot_egox installed report them so (re-run lerobot-eval --env.type=egox)"
+        )
+    return groups[name]
 
 
 @EnvConfig.register_subclass("egox")
@@ -75,3 +98,12 @@ class EgoXEnvConfig(EnvConfig):
         if self.episode_length:
             kwargs["max_episode_steps"] = self.episode_length
         return kwargs
+
+    @property
+    def task_group(self) -> str:
+        return task_group_name(self.embodiment, self.task, self.variant)
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """LeRobot's vector env, reported under the task group that names embodiment, task and variant
+        (``xarm7_sort_id``) instead of the env type, so ``eval_info.json`` and the video folders say what ran."""
+        return {self.task_group: super().create_envs(n_envs, use_async_envs)[self.type]}

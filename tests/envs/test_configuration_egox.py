@@ -4,6 +4,7 @@ from lerobot.envs.configs import EnvConfig
 
 from lerobot_egox import layout
 from lerobot_egox.envs import EgoXEnvConfig
+from lerobot_egox.envs.configuration_egox import split_task_group_name, task_group_name
 from lerobot_egox.envs.registration import SIMULATED, VARIANTS, gym_id
 
 
@@ -41,3 +42,23 @@ def test_unsimulated_pairs_raise(monkeypatch):
 def test_bad_values_raise(field, value):
     with pytest.raises(ValueError, match=field):
         EgoXEnvConfig(**{field: value})
+
+
+def test_create_envs_reports_the_env_under_its_embodiment_task_and_variant():
+    cfg = EgoXEnvConfig(embodiment="z1", task="scoop", variant="ood", image_size=(32, 32), episode_length=3)
+    envs = cfg.create_envs(n_envs=1)
+    try:
+        assert list(envs) == ["z1_scoop_ood"] and list(envs["z1_scoop_ood"]) == [0]
+        observation, _ = envs["z1_scoop_ood"][0].reset(seed=0)
+        assert observation["agent_pos"].shape == (1, layout.STATE.size)
+    finally:
+        envs["z1_scoop_ood"][0].close()
+
+
+def test_task_group_names_split_back_into_embodiment_task_and_variant():
+    for emb, tasks in SIMULATED.items():
+        for task in tasks:
+            for variant in VARIANTS:
+                assert split_task_group_name(task_group_name(emb, task, variant)) == (emb, task, variant)
+    with pytest.raises(ValueError, match="'egox' does not name an EgoX embodiment"):
+        split_task_group_name("egox")

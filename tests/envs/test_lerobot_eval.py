@@ -55,6 +55,7 @@ def test_stock_lerobot_eval_with_two_async_envs(tmp_path):
     assert result.returncode == 0, log[-3000:]
     assert "async=True" in log
     info = json.loads((out / "eval_info.json").read_text())
+    assert info["per_task"][0]["task_group"] == "xarm7_sort_ood" and list(info["per_group"]) == ["xarm7_sort_ood"]
     metrics = info["per_task"][0]["metrics"]
     assert len(metrics["successes"]) == 2 and not any(metrics["successes"])
-    assert len(list((out / "videos").rglob("*.mp4"))) == 2
+    assert len(list((out / "videos" / "xarm7_sort_ood_0").glob("*.mp4"))) == 2
