@@ -27,7 +27,9 @@ BAR_GROUP_WIDTH = 0.8
 
 
 def plot_methods(rows: Sequence[dict], methods: Sequence[str], path: Path, title: str) -> bool:
-    """Draw ``methods`` over the targets they were evaluated on into ``path``; ``False`` if nothing to draw."""
+    """Draw ``methods`` over the targets they were evaluated on into ``path``; ``False`` if nothing to draw.
+
+    A method is labelled by ``METHOD_LABELS``, any other name (an ``egox-report`` run) by itself."""
     rows = [row for row in rows if row["method"] in methods]
     if not rows:
         return False
@@ -49,7 +51,7 @@ def plot_methods(rows: Sequence[dict], methods: Sequence[str], path: Path, title
                     heights.append(value)
                     errors[0].append(max(0.0, value - bounds[0]))
                     errors[1].append(max(0.0, bounds[1] - value))
-                ax.bar(xs, heights, width, yerr=errors, capsize=2, label=METHOD_LABELS[method])
+                ax.bar(xs, heights, width, yerr=errors, capsize=2, label=METHOD_LABELS.get(method, method))
             ax.set_xticks(range(len(targets)), targets, rotation=30, ha="right")
             ax.set_ylim(0, 1.05)
             ax.set_title(f"{label}, {variant}")
