@@ -14,3 +14,5 @@ use_pyav_when_torchcodec_cannot_load()
 from lerobot_egox import envs, fast_delta_query, policies  # noqa: E402, F401  (registration side effects)
 
 fast_delta_query.install()
+
+DISTRIBUTION = "lerobot_policy_egox"  # what `pip install` takes: [project] name in pyproject.toml

@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
+from huggingface_hub import ModelCard
 from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
@@ -44,6 +45,7 @@ from lerobot_egox.policies.configuration_mxt_plus import (
     MXTConfig,
     MXTPlusConfig,
 )
+from lerobot_egox.policies.model_card import policy_model_card
 from lerobot_egox.statistics import embodiments_in_stats, frame_count, valid_stats
 
 IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
@@ -818,6 +820,23 @@ class MXTPlusPolicy(PreTrainedPolicy):
         if reduction == "none":
             return per["action"] * per["action_ok"] + per["dream_weight"] * per["dream"] * per["dream_ok"], info
         return loss, info
+
+    # ----- hub card -----------------------------------------------------------------------------------------------
+
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg: Any = None,
+        dataset_meta: Any = None,
+    ) -> ModelCard:
+        """The EgoX card (``lerobot_egox.policies.model_card``) instead of LeRobot's generic one, checked by the hub
+        as LeRobot's is."""
+        card = policy_model_card(self, dataset_repo_id, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+        card.validate()
+        return card
 
 
 class DreamLoss(NamedTuple):

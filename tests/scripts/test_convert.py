@@ -29,7 +29,7 @@ def test_egodex_with_push_to_hub(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert validate_dataset(out) == []
     assert "wrote 1 episodes, 20 frames" in capsys.readouterr().out
     assert Path(hub.call("upload_folder")["folder_path"]) == out
-    assert "`human` (id 0, 1 episodes)" in hub.card and '"confidence_threshold": 0.3' in hub.card
+    assert "| `human` | 0 | 1 | " in hub.card and '"confidence_threshold": 0.3' in hub.card
     meta = json.loads((out / layout.EGOX_META_FILE).read_text())
     assert meta["sources"][0]["source"] == f"egodex:{tmp_path / 'src'}"
 
