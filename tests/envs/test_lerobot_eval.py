@@ -1,4 +1,5 @@
-"""The env runs under the stock ``lerobot-eval`` with async workers, driving a stock ACT trained on collected data."""
+"""The env runs under the stock ``lerobot-eval`` with async workers, driving a stock ACT trained on collected data;
+``egox-report`` reads its output."""
 
 import json
 import os
@@ -9,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_egox.scripts.collect import collect
+from lerobot_egox.scripts.report import main as report_main
 
 BIN = Path(sys.executable).parent
 
@@ -59,3 +61,8 @@ def test_stock_lerobot_eval_with_two_async_envs(tmp_path):
     metrics = info["per_task"][0]["metrics"]
     assert len(metrics["successes"]) == 2 and not any(metrics["successes"])
     assert len(list((out / "videos" / "xarm7_sort_ood_0").glob("*.mp4"))) == 2
+    # egox-report reads what lerobot-eval wrote: the env named by the task group, the score as its own key
+    assert report_main([str(out), "--out", str(tmp_path / "report")]) == 0
+    (row,) = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert (row["embodiment"], row["task"], row["variant"], row["n_episodes"]) == ("xarm7", "sort", "ood", 2)
+    assert row["score"] == pytest.approx(info["overall"]["avg_sum_reward"]) and row["success_rate"] == 0.0
