@@ -34,17 +34,20 @@ def lerobot_eval_default_seed() -> int | None:
     return {field.name: field.default for field in dataclasses.fields(EvalPipelineConfig)}["seed"]
 
 
-def _read_json(path: Path) -> object:
+def _read_json(path: Path, expected: type) -> dict | list:
     try:
-        return json.loads(path.read_text())
+        value = json.loads(path.read_text())
     except json.JSONDecodeError as error:
         raise ValueError(f"{path}: not valid JSON ({error}); re-run the command that wrote it") from None
+    if not isinstance(value, expected):
+        raise ValueError(f"{path}: expected a JSON {expected.__name__}; re-run the command that wrote it")
+    return value
 
 
 def eval_row(eval_dir: Path, seed: int | None) -> dict:
     """The report row of one ``lerobot-eval`` output evaluated with ``--seed=seed``; its run is the folder's name."""
     eval_info = eval_dir / EVAL_INFO_FILE
-    tasks = _read_json(eval_info).get("per_task", [])
+    tasks = _read_json(eval_info, dict).get("per_task", [])
     if any("task_group" not in task or "metrics" not in task for task in tasks):
         raise ValueError(f"{eval_info}: a per_task entry has no task_group or metrics; re-run lerobot-eval")
     groups = sorted({task["task_group"] for task in tasks})
@@ -62,7 +65,7 @@ def eval_row(eval_dir: Path, seed: int | None) -> dict:
         ) from None
     return {
         "source": str(eval_dir),
-        "run": eval_dir.name,
+        "run": eval_dir.resolve().name,
         "embodiment": embodiment,
         "task": task,
         "variant": variant,
@@ -75,10 +78,10 @@ def experiment_rows(experiment_dir: Path, prefix_runs: bool) -> list[dict]:
     """The report rows of an ``egox-experiment`` run (its ``results.json`` rows); a row's run is its method, after
     the folder's name when ``prefix_runs`` (several experiments in one report)."""
     results = experiment_dir / EXPERIMENT_RESULTS_FILE
-    rows = _read_json(results)
+    rows = _read_json(results, list)
     required = ("embodiment", "task", "variant", "method", *SUMMARY_KEYS)
     for index, row in enumerate(rows):
-        missing = [key for key in required if key not in row]
+        missing = [key for key in required if key not in row] if isinstance(row, dict) else list(required)
         if missing:
             raise ValueError(
                 f"{results}: row {index} has no field {', '.join(missing)}; re-run egox-experiment on that folder "
@@ -87,7 +90,7 @@ def experiment_rows(experiment_dir: Path, prefix_runs: bool) -> list[dict]:
     return [
         {
             "source": str(experiment_dir),
-            "run": f"{experiment_dir.name}/{row['method']}" if prefix_runs else row["method"],
+            "run": f"{experiment_dir.resolve().name}/{row['method']}" if prefix_runs else row["method"],
             **row,
         }
         for row in rows

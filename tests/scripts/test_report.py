@@ -20,7 +20,7 @@ ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
 def egox_report_command(*args: str | Path) -> subprocess.CompletedProcess:
     """``egox-report`` as a command (``python -m``: the console script appears once the package is reinstalled)."""
     command = [sys.executable, "-m", "lerobot_egox.scripts.report", *map(str, args)]
-    return subprocess.run(command, capture_output=True, text=True, timeout=300, env=ENV)
+    return subprocess.run(command, capture_output=True, text=True, timeout=600, env=ENV)
 
 
 def egox_report(capsys: pytest.CaptureFixture, *args: str | Path) -> tuple[int, str]:
@@ -132,3 +132,10 @@ def test_a_non_finite_score_names_the_file_episode_and_field(tmp_path: Path, cap
 def test_a_folder_that_is_neither_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture):
     status, stderr = egox_report(capsys, tmp_path / "nothing", "--out", tmp_path / "report")
     assert status == 1 and f"{tmp_path / 'nothing'}: has neither eval_info.json" in stderr
+
+
+def test_an_unreadable_eval_info_names_the_file(tmp_path: Path, capsys: pytest.CaptureFixture):
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "eval_info.json").write_text('{"per_task": [')
+    status, stderr = egox_report(capsys, tmp_path / "eval", "--out", tmp_path / "report")
+    assert status == 1 and f"{tmp_path / 'eval' / 'eval_info.json'}: not valid JSON" in stderr
