@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
 
 from lerobot_egox import layout
+from lerobot_egox.egox_meta import read_data_tables
 from lerobot_egox.embodiments import EmbodimentSpec, embodiment_by_id, get_embodiment
 from lerobot_egox.policies.action_masks import ChunkActionMasks
 from lerobot_egox.policies.configuration_mxt_plus import (
@@ -46,7 +47,7 @@ from lerobot_egox.policies.configuration_mxt_plus import (
     MXTPlusConfig,
 )
 from lerobot_egox.policies.model_card import policy_model_card
-from lerobot_egox.statistics import embodiments_in_stats, frame_count, valid_stats
+from lerobot_egox.statistics import embodiment_stats, embodiments_in_stats, frame_count, valid_stats
 
 IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
 STATE_PAD_KEY = f"{layout.STATE_KEY}_is_pad"
@@ -397,12 +398,14 @@ class MXTPlusPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
+        dataset_stats = with_embodiment_stats(dataset_stats, dataset_meta)
         names = list(config.embodiments)
         names += [e for e in embodiments_in_stats(dataset_stats or {}) if e not in names]
         if not names:
             raise ValueError(
                 "MXT+ needs at least one embodiment: build it from an EgoX dataset (its meta/stats.json has "
-                "per-embodiment statistics) or set --policy.embodiments"
+                "per-embodiment statistics; restore lost ones with `egox-validate --root DIR --repair`) or set "
+                "--policy.embodiments"
             )
         config.embodiments = names
         if config.dreaming and dataset_meta is not None:
@@ -452,8 +455,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
         if not names:
             raise ValueError(
                 f"the dataset statistics have no per-embodiment entries ({layout.STATE_KEY}@<embodiment>), which "
-                f"{self.name} normalises with; write the dataset with EgoXDatasetWriter or egox-convert (LeRobot's "
-                "merge keeps them; recomputing stats with other tools drops them)"
+                f"{self.name} normalises with; restore them with `egox-validate --root DIR --repair` (LeRobot's "
+                "merge keeps them; its delete_episodes and split drop them)"
             )
         for name in names:
             self.embodiment_modules[name].normalizer.set_stats(dataset_stats, name)
@@ -837,6 +840,16 @@ class MXTPlusPolicy(PreTrainedPolicy):
         card = policy_model_card(self, dataset_repo_id, license, tags, cfg=cfg, dataset_meta=dataset_meta)
         card.validate()
         return card
+
+
+def with_embodiment_stats(dataset_stats: dict | None, dataset_meta: Any | None) -> dict | None:
+    """The dataset statistics, with the per-embodiment entries computed from the training dataset's data files on
+    disk when ``meta/stats.json`` has none (LeRobot's ``lerobot-edit-dataset`` ``delete_episodes`` and ``split``
+    recompute the global statistics and drop them)."""
+    if dataset_stats is None or dataset_meta is None or embodiments_in_stats(dataset_stats):
+        return dataset_stats
+    derived = embodiment_stats(read_data_tables(dataset_meta.root))
+    return {**dataset_stats, **derived}
 
 
 class DreamLoss(NamedTuple):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import itertools
+import json
+import shutil
 
 import numpy as np
 import pytest
@@ -643,6 +645,22 @@ def test_embodiment_latent_ignores_masked_joint_dimensions(policy, batch):
     torch.testing.assert_close(mods.embodiment_tokenizer(changed), reference, atol=ATOL, rtol=0)
     garbage[:, 3] += 1.0
     assert not torch.allclose(mods.embodiment_tokenizer(changed), reference, atol=1e-3)
+
+
+def test_per_embodiment_statistics_dropped_by_stock_tools_are_derived_from_the_data(two_embodiment_dataset, tmp_path):
+    """LeRobot's delete_episodes and split rewrite meta/stats.json without the per-embodiment entries; built on
+    such a dataset, the policy computes them from its data files and normalises as with the originals."""
+    root = tmp_path / "stripped"
+    shutil.copytree(two_embodiment_dataset, root)
+    stats_path = root / "meta" / "stats.json"
+    stats = json.loads(stats_path.read_text())
+    stats_path.write_text(json.dumps({key: value for key, value in stats.items() if "@" not in key}))
+    stripped = build_policy(root)
+    original = build_policy(two_embodiment_dataset)
+    assert stripped.mixture_weights == pytest.approx(original.mixture_weights)
+    for name in ("xarm7", "g1"):
+        for buffer, value in original.embodiment_modules[name].normalizer.state_dict().items():
+            torch.testing.assert_close(stripped.embodiment_modules[name].normalizer.state_dict()[buffer], value)
 
 
 def test_actions_are_unnormalised_with_the_embodiment_statistics(two_embodiment_dataset):
