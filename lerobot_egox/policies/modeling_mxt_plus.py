@@ -819,6 +819,28 @@ class MXTPlusPolicy(PreTrainedPolicy):
             return per["action"] * per["action_ok"] + per["dream_weight"] * per["dream"] * per["dream_ok"], info
         return loss, info
 
+    @torch.no_grad()
+    def dream(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor] | None:
+        """For a batch of one embodiment's current frames: the dreams (B, K, d) at the offsets ``dream_offsets`` and
+        the dreaming target of each current frame itself (B, d), as the dreaming loss compares them; a rollout
+        compares the dream of step t at offset k with the target of step t + k. None when the embodiment has no
+        dreaming expert (MXT, ``dreaming=false``)."""
+        self.eval()
+        hidden, groups = self._encode_batch(batch)
+        if len(groups) != 1:
+            raise ValueError(f"dream() takes a batch of one embodiment, got {[name for name, _ in groups]}")
+        name = groups[0][0]
+        expert = self.embodiment_modules[name].dream_expert
+        if expert is None:
+            return None
+        dreams = expert(hidden.flatten(1)).view(hidden.shape[0], len(self.config.dream_offsets), -1)
+        # _dream_targets reads frames 1: of (B, 1 + K, ...) inputs: give it the current frame as frame 1.
+        frames = {
+            key: _current(batch[key], ndim).unsqueeze(1).expand(-1, 2, *([-1] * ndim))
+            for key, ndim in ((layout.IMAGE_KEY, 3), (layout.STATE_KEY, 1), (layout.STATE_MASK_KEY, 1))
+        }
+        return dreams, self._dream_targets(name, frames, None)[:, 0]
+
 
 class DreamLoss(NamedTuple):
     """Per-sample dreaming losses of one embodiment's rows, which rows have a valid offset, the per-sample loss of

@@ -690,3 +690,28 @@ def test_states_are_normalised_with_the_embodiment_statistics(policy, batch):
     finally:
         for name, mods in policy.embodiment_modules.items():
             mods.normalizer.state_mean.copy_(means[name])
+
+
+def test_dream_gives_the_dreams_and_targets_the_dreaming_loss_compares(policy, batch, two_embodiment_dataset):
+    """The dreaming loss of a training batch, rebuilt from ``dream`` on its frame 0 (the dreams) and on its frame at
+    each offset (that frame's target), equals the loss ``forward`` reports."""
+    one = _rows(batch, _ids(batch) == get_embodiment("xarm7").id)
+    keys = (layout.IMAGE_KEY, layout.STATE_KEY, layout.STATE_MASK_KEY, layout.EMBODIMENT_ID_KEY)
+
+    def frame(j: int) -> dict:
+        return {key: one[key][:, j] for key in keys}
+
+    dreams, _ = policy.dream(frame(0))
+    offsets = policy.config.dream_offsets
+    assert dreams.shape == (len(one[layout.STATE_KEY]), len(offsets), policy.config.dim_model)
+    targets = torch.stack([policy.dream(frame(1 + j))[1] for j in range(len(offsets))], 1)
+    valid = ~(one["observation.state_is_pad"][:, 1:] | one[f"{layout.IMAGE_KEY}_is_pad"][:, 1:])
+    magnitude = torch.nn.functional.smooth_l1_loss(dreams.norm(dim=-1), targets.norm(dim=-1), reduction="none")
+    cosine = torch.nn.functional.cosine_similarity(dreams, targets, dim=-1)
+    per_offset = 1 - cosine + policy.config.dream_beta * magnitude
+    count = valid.sum(1)
+    per_sample = (per_offset * valid).sum(1) / count.clamp_min(1)
+    expected = per_sample[count > 0].mean().item()
+    assert policy.forward(one)[1]["dream_loss"] == pytest.approx(expected, rel=1e-5)
+    mxt = build_policy(two_embodiment_dataset, "mxt").eval()
+    assert mxt.dream(frame(0)) is None, "MXT does not dream"
