@@ -49,7 +49,7 @@ def _log_keypoints(
     rec.log(path, rr.Points3D(points[valid], colors=color, radii=0.006, labels=labels))
 
 
-def _log_vector(
+def log_vector(
     rec: rr.RecordingStream,
     vector: layout.Vector,
     values: np.ndarray,
@@ -57,7 +57,8 @@ def _log_vector(
     spec: EmbodimentSpec,
     base: str,
 ) -> None:
-    """Poses, keypoints and masks of ``observation.state`` or ``action`` for one frame."""
+    """Log the poses, keypoints, joints and slot masks of one frame's ``observation.state`` or ``action`` (``base``
+    prefixes the EE entities: ``""`` for the state, ``"targets/"`` for the action)."""
     sizes = spec.slot_sizes(vector.key)
     target = vector.key == layout.ACTION_KEY
     kind = "action" if target else "state"
@@ -103,8 +104,8 @@ def log_episode(rec: rr.RecordingStream, root: str | Path, episode: int) -> int:
         if task != last_task:
             rec.log("task", rr.TextLog(task))
             last_task = task
-        _log_vector(rec, layout.STATE, state[t], state_mask[t], spec, "")
-        _log_vector(rec, layout.ACTION, action[t], action_mask[t], spec, "targets/")
+        log_vector(rec, layout.STATE, state[t], state_mask[t], spec, "")
+        log_vector(rec, layout.ACTION, action[t], action_mask[t], spec, "targets/")
     return len(state)
 
 

@@ -25,3 +25,32 @@ def two_embodiment_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     root = tmp_path_factory.mktemp("datasets") / "xarm7_g1"
     return write_synthetic_dataset(root, embodiments=("xarm7", "g1"), episodes=2, frames=30, seed=1)
+
+
+@pytest.fixture(scope="session")
+def mxt_plus_checkpoint(two_embodiment_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained MXT+ of ``two_embodiment_dataset`` (xarm7 and g1, 32x32 images) saved as lerobot-train saves
+    ``pretrained_model``: the policy and its processors. Chunks of 8 steps, 4 executed per chunk, dreams 2 and 4
+    frames ahead."""
+    import torch
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+
+    import lerobot_egox  # noqa: F401  (registers mxt_plus)
+
+    meta = LeRobotDatasetMetadata("local/xarm7_g1", root=two_embodiment_dataset)
+    config = make_policy_config(
+        "mxt_plus",
+        device="cpu",
+        push_to_hub=False,
+        chunk_size=8,
+        n_action_steps=4,
+        dream_offsets=[2, 4],
+    )
+    torch.manual_seed(0)
+    policy = make_policy(config, ds_meta=meta)
+    out = tmp_path_factory.mktemp("checkpoints") / "pretrained_model"
+    policy.save_pretrained(out)
+    for processor in make_pre_post_processors(policy.config, dataset_stats=meta.stats):
+        processor.save_pretrained(out)
+    return out

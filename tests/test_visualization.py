@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
+from rrd_testing import read_rrd
 
 from lerobot_egox import geometry, layout
 from lerobot_egox.dataset_writer import EgoXDatasetWriter
@@ -45,22 +45,6 @@ def human_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
             )
         writer.save_episode()
     return root
-
-
-def read_rrd(path: Path) -> dict[str, dict[str, dict[int, object]]]:
-    """entity path -> column -> frame_index -> value."""
-    from rerun.experimental import RrdReader
-
-    out: dict[str, dict[str, dict[int, object]]] = defaultdict(lambda: defaultdict(dict))
-    for chunk in RrdReader(path).store().stream().to_chunks():
-        batch = chunk.to_record_batch()
-        names = batch.schema.names
-        frames = batch.column("frame_index").to_pylist() if "frame_index" in names else [None] * batch.num_rows
-        for name in names:
-            if ":" in name:
-                for frame, value in zip(frames, batch.column(name).to_pylist(), strict=True):
-                    out[str(chunk.entity_path)][name][frame] = value
-    return out
 
 
 def test_episode_recording_has_every_entity_with_the_dataset_values(human_dataset: Path, tmp_path: Path):

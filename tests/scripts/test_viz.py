@@ -41,3 +41,22 @@ def test_lerobot_dataset_viz_reads_egox_datasets(two_embodiment_dataset: Path, t
     rr.disconnect()  # close LeRobot's global recording so the file is complete
     # LeRobot logs the camera under its key, ``action`` and ``observation.state`` (as ``state``).
     assert {f"/{layout.IMAGE_KEY}", f"/{layout.ACTION_KEY}", "/state"} <= _entities(Path(rrd))
+
+
+def test_egox_viz_rollout_saves_a_recording(mxt_plus_checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture):
+    rrd = tmp_path / "rollout.rrd"
+    flags = ["--embodiment", "xarm7", "--task", "sort", "--variant", "id", "--seed", "1", "--episode_length", "5"]
+    assert main(["rollout", f"--policy.path={mxt_plus_checkpoint}", *flags, "--out", str(rrd)]) == 0
+    assert "xarm7/sort/id seed 1: 5 steps, no success, score" in capsys.readouterr().out
+    assert {
+        "/camera/main",
+        "/world/predicted/right_ee",
+        "/world/executed/right_ee",
+        "/outcome/success",
+        "/dreaming/cosine/offset_2",
+    } <= _entities(rrd)
+    missing = tmp_path / "missing.rrd"
+    assert main(["rollout", f"--policy.path={tmp_path / 'nothing'}", *flags, "--out", str(missing)]) == 1
+    err = capsys.readouterr().err
+    assert "nothing: no policy checkpoint here (config.json is missing)" in err
+    assert not missing.exists(), "a failed rollout leaves no recording behind"
