@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import rerun as rr
@@ -35,6 +35,9 @@ import torch
 from lerobot_egox import geometry, layout
 from lerobot_egox.embodiments import EmbodimentSpec, get_embodiment
 from lerobot_egox.visualization import AXIS_LENGTH, log_vector
+
+if TYPE_CHECKING:
+    from lerobot.configs.policies import PreTrainedConfig
 
 EXECUTED_COLOR = (60, 200, 80)
 PREDICTED_COLOR = (230, 60, 200)
@@ -122,7 +125,8 @@ def dream_cosines(dreams: np.ndarray, targets: np.ndarray, offsets: tuple[int, .
     return out
 
 
-def _checkpoint_config(policy_path: str | Path, device: str):
+def _checkpoint_config(policy_path: str | Path, device: str) -> PreTrainedConfig:
+    """The checkpoint's policy config, set to run on ``device``, with clear errors for what cannot drive the env."""
     from lerobot.configs.policies import PreTrainedConfig
 
     path = Path(policy_path)
