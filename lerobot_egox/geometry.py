@@ -9,11 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 
-# OpenCV camera axes (x right, y down, z forward) expressed in F_u axes (x forward, y left, z up).
-R_FU_FROM_OPENCV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-# MuJoCo / OpenGL camera axes (x right, y up, looking along -z) expressed in F_u axes.
-R_FU_FROM_OPENGL = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
 
 def se3(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     """Build ``(..., 4, 4)`` transforms from ``(..., 3, 3)`` rotations and ``(..., 3)`` translations."""
@@ -31,14 +26,6 @@ def se3_inverse(transform: np.ndarray) -> np.ndarray:
     """Inverse of rigid transforms, using the transpose of the rotation."""
     rotation_t = np.swapaxes(transform[..., :3, :3], -1, -2)
     return se3(rotation_t, -np.einsum("...ij,...j->...i", rotation_t, transform[..., :3, 3]))
-
-
-def se3_compose(*transforms: np.ndarray) -> np.ndarray:
-    """``T_1 @ T_2 @ ...`` with broadcasting."""
-    out = transforms[0]
-    for transform in transforms[1:]:
-        out = out @ transform
-    return out
 
 
 def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -183,16 +170,6 @@ def pose9_from_transform(transform: np.ndarray) -> np.ndarray:
 def transform_from_pose9(pose: np.ndarray) -> np.ndarray:
     """``(..., 9)`` EgoX pose -> ``(..., 4, 4)``."""
     return se3(matrix_from_rot6d(pose[..., 3:9]), pose[..., :3])
-
-
-def relative_transform(reference: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """``inv(T_w_ref) @ T_w_x``: the pose of x expressed in the reference frame."""
-    return se3_inverse(reference) @ transform
-
-
-def chunk_relative(chunk: np.ndarray) -> np.ndarray:
-    """EgoScale's relative chunk ``dW_t = inv(W_0) W_t`` for a ``(..., H, 4, 4)`` pose chunk."""
-    return se3_inverse(chunk[..., :1, :, :]) @ chunk
 
 
 def gravity_aligned_frame(

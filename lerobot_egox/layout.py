@@ -28,7 +28,6 @@ FRAME_CONVENTION = (
 
 POSE_DIM = 9  # xyz + 6D rotation
 MAX_KEYPOINTS = 5  # per end effector
-KEYPOINT_DIM = 3 * MAX_KEYPOINTS
 ROBOT_JOINT_DIM = 24
 EE_JOINT_DIM = 24
 

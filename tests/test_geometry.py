@@ -49,9 +49,8 @@ def test_gram_schmidt_gives_rotations(rot6d):
 def test_se3_inverse_and_composition(q1, t1, q2, t2):
     a = geometry.se3(geometry.matrix_from_quat(q1), t1)
     b = geometry.se3(geometry.matrix_from_quat(q2), t2)
-    assert np.allclose(geometry.se3_compose(a, geometry.se3_inverse(a)), np.eye(4), atol=1e-9)
+    assert np.allclose(a @ geometry.se3_inverse(a), np.eye(4), atol=1e-9)
     assert np.allclose(geometry.se3_inverse(a @ b), geometry.se3_inverse(b) @ geometry.se3_inverse(a), atol=1e-9)
-    assert np.allclose(geometry.relative_transform(a, a @ b), b, atol=1e-9)
     pose = geometry.pose9_from_transform(a)
     assert np.allclose(geometry.transform_from_pose9(pose), a, atol=1e-9)
 
@@ -65,15 +64,6 @@ def test_batched_shapes_and_points():
     assert moved.shape == (5, 7, 3)
     assert np.allclose(back, points)
     assert geometry.quat_from_matrix(transforms[:, :3, :3]).shape == (5, 4)
-
-
-def test_chunk_relative_cancels_a_common_frame():
-    rng = np.random.default_rng(1)
-    chunk = random_transforms(rng, 6)
-    egomotion = random_transforms(rng, 1)[0]
-    relative = geometry.chunk_relative(chunk)
-    assert np.allclose(relative[0], np.eye(4), atol=1e-9)
-    assert np.allclose(geometry.chunk_relative(egomotion @ chunk), relative, atol=1e-9)
 
 
 def test_gravity_aligned_frame_from_a_pitched_opencv_camera():
@@ -92,9 +82,6 @@ def test_gravity_aligned_frame_from_a_pitched_opencv_camera():
     point = camera[:3, 3] + 1.0 * forward
     local = geometry.transform_points(geometry.se3_inverse(frame), point[None])[0]
     assert local[0] > 0 and local[2] < 0 and abs(local[1]) < 1e-12
-    # The OpenCV-to-F_u axis change agrees: the optical axis is F_u's x for a level camera.
-    assert np.allclose(geometry.R_FU_FROM_OPENCV @ [0, 0, 1], [1, 0, 0])
-    assert np.allclose(geometry.R_FU_FROM_OPENGL @ [0, 0, -1], [1, 0, 0])
 
 
 def test_camera_looking_down_has_no_forward_axis():
