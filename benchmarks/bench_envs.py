@@ -11,6 +11,7 @@ the mean final score. Speed: a scripted expert drives the env (so contacts happe
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import tempfile
@@ -22,42 +23,34 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
-from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS
+from lerobot_egox.envs.registration import EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS
 
 
 def expert_episode(args: tuple[str, str, str, int]) -> tuple[bool, float, int]:
     """Run one expert episode without rendering: (success, final score, steps)."""
     from lerobot_egox.envs.egox_env import EgoXEnv
-    from lerobot_egox.envs.experts import make_expert
+    from lerobot_egox.envs.rollout import expert_rollout
 
     embodiment, task, variant, seed = args
     env = EgoXEnv(embodiment, task, variant, obs_type="agent_pos")
-    env.reset(seed=seed)
-    expert = make_expert(env, np.random.default_rng(seed))
     info, steps = {}, 0
-    while steps < DEFAULT_EPISODE_STEPS[task]:
-        _, _, terminated, _, info = env.step(expert.act())
-        steps += 1
-        if terminated:
-            break
+    for step in expert_rollout(env, seed):
+        info, steps = step.info, steps + 1
     return bool(info["is_success"]), float(info["score"]), steps
 
 
 def bench_speed(embodiment: str, task: str, steps: int, render: bool) -> float:
     """Env steps per second (expert actions, one env, this process)."""
     from lerobot_egox.envs.egox_env import EgoXEnv
-    from lerobot_egox.envs.experts import make_expert
+    from lerobot_egox.envs.rollout import expert_rollout
 
     env = EgoXEnv(embodiment, task, "id", obs_type="pixels_agent_pos" if render else "agent_pos")
-    env.reset(seed=0)
-    expert = make_expert(env, np.random.default_rng(0))
-    env.step(expert.act())  # renderer and caches warm
+    # Expert episodes one after the other (seeds 0, 1, ...); resets count toward the time.
+    stream = itertools.chain.from_iterable(expert_rollout(env, seed) for seed in itertools.count())
+    next(stream)  # renderer and caches warm
     start = time.perf_counter()
-    for _ in range(steps):
-        _, _, terminated, _, _ = env.step(expert.act())
-        if terminated:
-            env.reset(seed=1)
-            expert = make_expert(env, np.random.default_rng(1))
+    for _ in itertools.islice(stream, steps):
+        pass
     elapsed = time.perf_counter() - start
     env.close()
     return steps / elapsed

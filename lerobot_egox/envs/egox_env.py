@@ -11,10 +11,9 @@ import numpy as np
 
 from lerobot_egox import geometry, layout
 from lerobot_egox.envs.controller import Controller
-from lerobot_egox.envs.registration import SIMULATED
-from lerobot_egox.envs.robots import build_robot
+from lerobot_egox.envs.registration import SIMULATED, simulated_embodiment, simulated_task
 from lerobot_egox.envs.scene import SUBSTEPS, compiled_model
-from lerobot_egox.envs.tasks import Evaluation, make_task
+from lerobot_egox.envs.tasks import Evaluation
 
 SETTLE_STEPS = 60  # physics steps after a reset, before the first observation
 CAMERA_FORWARD = np.array([0.0, 0.0, -1.0])  # MuJoCo cameras look along their -z
@@ -49,8 +48,8 @@ class EgoXEnv(gym.Env):
         self.obs_type = obs_type
         if task not in SIMULATED.get(embodiment, ()):
             raise ValueError(f"{embodiment}/{task} is not simulated; simulated: {SIMULATED}")
-        self.robot = build_robot(embodiment)
-        self.task_obj = make_task(task, variant, self.robot.tool_body)
+        self.robot = simulated_embodiment(embodiment).robot
+        self.task_obj = simulated_task(task).task(variant, self.robot.tool_body)
         self.task = task
         self.variant = variant
         self.render_mode = render_mode

@@ -47,11 +47,10 @@ def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
 @cache
 def compiled_model(embodiment: str, task: str, variant: str) -> mujoco.MjModel:
     """The compiled world for (embodiment, task, variant), built once per process; copy it before mutating."""
-    from lerobot_egox.envs.robots import build_robot
-    from lerobot_egox.envs.tasks import make_task
+    from lerobot_egox.envs.registration import simulated_embodiment, simulated_task
 
-    robot = build_robot(embodiment)
-    task_obj = make_task(task, variant, robot.tool_body)
+    robot = simulated_embodiment(embodiment).robot
+    task_obj = simulated_task(task).task(variant, robot.tool_body)
     xml = model_xml(robot, task_obj.xml(), task_obj.lighting())
     try:
         return mujoco.MjModel.from_xml_string(xml)
@@ -62,6 +61,6 @@ def compiled_model(embodiment: str, task: str, variant: str) -> mujoco.MjModel:
 @cache
 def kinematic_model(embodiment: str) -> mujoco.MjModel:
     """The robot alone (no task objects): used by the IK and retargeting of the controller."""
-    from lerobot_egox.envs.robots import build_robot
+    from lerobot_egox.envs.registration import simulated_embodiment
 
-    return mujoco.MjModel.from_xml_string(model_xml(build_robot(embodiment)))
+    return mujoco.MjModel.from_xml_string(model_xml(simulated_embodiment(embodiment).robot))

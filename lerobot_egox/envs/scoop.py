@@ -19,6 +19,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from lerobot_egox.envs.dish import DISH, DISH_WALL, dish_geoms
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.tasks import (
     Evaluation,
@@ -40,26 +41,10 @@ BOX_HEIGHT = 0.03
 LEDGE_WIDTH = 0.1
 BIN_INNER = (0.07, 0.07)
 BIN_HEIGHT = 0.05
-DISH = (0.04, 0.035, 0.0015)  # half extents of the dish floor
-DISH_WALL = 0.025
 GRIP_X = -0.095  # handle centre in the scoop frame
 GRIP_Z = 0.055
 GRIP_HALF = (0.05, 0.013, 0.012)
 PARK = (-1.5, 1.0)
-
-
-def dish_geoms(prefix: str) -> str:
-    """The dish (thin floor, back and side walls; open front) in a frame at the floor's bottom centre, x forward."""
-    dx, dy, dz = DISH
-    h = DISH_WALL / 2
-    t = 0.0015
-    metal = 'density="3000" rgba="0.3 0.55 0.8 1" condim="4" friction="0.6 0.01 0.001"'
-    return (
-        f'<geom name="{prefix}_floor" type="box" pos="0 0 {dz}" size="{dx} {dy} {dz}" {metal}/>'
-        f'<geom name="{prefix}_back" type="box" pos="{-dx - t} 0 {h}" size="{t} {dy + 2 * t} {h}" {metal}/>'
-        f'<geom name="{prefix}_left" type="box" pos="0 {dy + t} {h}" size="{dx} {t} {h}" {metal}/>'
-        f'<geom name="{prefix}_right" type="box" pos="0 {-dy - t} {h}" size="{dx} {t} {h}" {metal}/>'
-    )
 
 
 def scoop_xml() -> str:
@@ -94,8 +79,7 @@ class ScoopTask(Task):
     name = "scoop"
 
     def __init__(self, variant: str, tool_body: str = "") -> None:
-        super().__init__(variant)
-        self.tool_body = tool_body
+        super().__init__(variant, tool_body)
         self.scoop_body = tool_body or "obj_scoop"
         self.success_fraction = SUCCESS_FRACTION
         self.particles: list[str] = []

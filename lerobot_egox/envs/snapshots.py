@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS
+from lerobot_egox.envs.registration import EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS
 
 
 def expert_frames(
@@ -19,17 +19,15 @@ def expert_frames(
 ) -> tuple[list[np.ndarray], dict]:
     """``count`` main-camera frames spread over one expert episode (first and last included), and its final info."""
     from lerobot_egox.envs.egox_env import EgoXEnv
-    from lerobot_egox.envs.experts import make_expert
+    from lerobot_egox.envs.rollout import expert_rollout
 
     env = EgoXEnv(embodiment, task, variant, image_size=(size, size))
-    obs, info = env.reset(seed=seed)
-    expert = make_expert(env, np.random.default_rng(seed))
-    frames = [obs["pixels"]["main"]]
-    for _ in range(DEFAULT_EPISODE_STEPS[task]):
-        obs, _, terminated, _, info = env.step(expert.act())
-        frames.append(obs["pixels"]["main"])
-        if terminated:
-            break
+    frames, info = [], {}
+    for step in expert_rollout(env, seed):
+        if not frames:
+            frames.append(step.observation["pixels"]["main"])
+        frames.append(step.next_observation["pixels"]["main"])
+        info = step.info
     env.close()
     picks = np.linspace(0, len(frames) - 1, count).round().astype(int)
     return [frames[i] for i in picks], info

@@ -51,8 +51,8 @@ class SortTask(Task):
 
     name = "sort"
 
-    def __init__(self, variant: str) -> None:
-        super().__init__(variant)
+    def __init__(self, variant: str, tool_body: str = "") -> None:
+        super().__init__(variant, tool_body)
         self.blocks: list[Block] = []
         self.containers: dict[str, str] = {}
         self._robot: np.ndarray | None = None

@@ -1,4 +1,4 @@
-"""The task interface shared by Sort and Scoop, object-state helpers and the task registry.
+"""The task interface shared by Sort and Scoop, and the object-state and fixture helpers tasks use.
 
 Naming contract inside the compiled model: movable task objects are bodies named ``obj_*`` (free joints), fixtures
 (containers, boxes, bins) are mocap bodies named ``fix_*``; every other non-world body belongs to the robot.
@@ -27,14 +27,17 @@ class Evaluation:
 
 
 class Task(abc.ABC):
-    """A tabletop task: its bodies as MJCF, its randomisation per episode and its scoring."""
+    """A tabletop task: its bodies as MJCF, its randomisation per episode and its scoring; registered with
+    :func:`lerobot_egox.envs.registration.register_task`."""
 
     name: str = ""
 
-    def __init__(self, variant: str) -> None:
+    def __init__(self, variant: str, tool_body: str = "") -> None:
+        """``tool_body`` names the robot's rigid tool body (:attr:`RobotModel.tool_body`), if it has one."""
         if variant not in ("id", "ood"):
             raise ValueError(f"variant must be 'id' or 'ood', got {variant!r}")
         self.variant = variant
+        self.tool_body = tool_body
 
     @abc.abstractmethod
     def xml(self) -> str:
@@ -107,15 +110,3 @@ def open_box_xml(name: str, inner_half: tuple[float, float], height: float, rgba
         f'<geom name="{name}_wy1" type="box" pos="0 {-hy - t} {h}" size="{hx} {t} {h}" rgba="{rgba}"/>',
     ]
     return f'<body name="{name}" mocap="true">{"".join(geoms)}</body>'
-
-
-def make_task(name: str, variant: str, tool_body: str = "") -> Task:
-    """A task instance by name (``sort`` or ``scoop``); ``tool_body`` is the robot's own scoop tool, if any."""
-    import importlib
-
-    classes = {"sort": "lerobot_egox.envs.sort:SortTask", "scoop": "lerobot_egox.envs.scoop:ScoopTask"}
-    if name not in classes:
-        raise ValueError(f"unknown task {name!r}; known: {sorted(classes)}")
-    module, cls = classes[name].split(":")
-    task_cls = getattr(importlib.import_module(module), cls)
-    return task_cls(variant, tool_body) if name == "scoop" else task_cls(variant)

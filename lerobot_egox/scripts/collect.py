@@ -44,14 +44,14 @@ def collect(
     """
     from lerobot_egox.dataset_writer import EgoXDatasetWriter
     from lerobot_egox.envs.egox_env import EgoXEnv
-    from lerobot_egox.envs.experts import make_expert
-    from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS
+    from lerobot_egox.envs.registration import simulated_task
+    from lerobot_egox.envs.rollout import expert_rollout
 
     env = EgoXEnv(embodiment, task, variant, image_size=image_size)
     spec = env.robot.spec
     state_sizes = spec.slot_sizes(layout.STATE_KEY)
     action_sizes = spec.slot_sizes(layout.ACTION_KEY)
-    steps = max_steps or DEFAULT_EPISODE_STEPS[task]
+    steps = max_steps or simulated_task(task).episode_steps
     max_attempts = max_attempts or 3 * episodes
     counts = {"kept": 0, "attempts": 0, "successes": 0, "frames": 0}
     settings = {"embodiment": embodiment, "task": task, "variant": variant, "seed": seed, "keep_failed": keep_failed}
@@ -66,23 +66,17 @@ def collect(
                 )
             episode_seed = seed + counts["attempts"]
             counts["attempts"] += 1
-            obs, info = env.reset(seed=episode_seed)
-            expert = make_expert(env, np.random.default_rng(episode_seed))
-            instruction = env.task_description
-            frames = 0
-            for _ in range(steps):
-                action = expert.act()
+            frames, info = 0, {}
+            for step in expert_rollout(env, episode_seed, steps):
                 writer.add_frame(
                     embodiment=embodiment,
-                    image=obs["pixels"]["main"],
-                    task=instruction,
-                    state=slot_values(layout.STATE, obs["agent_pos"], state_sizes),
-                    action=slot_values(layout.ACTION, action, action_sizes),
+                    image=step.observation["pixels"]["main"],
+                    task=env.task_description,
+                    state=slot_values(layout.STATE, step.observation["agent_pos"], state_sizes),
+                    action=slot_values(layout.ACTION, step.action, action_sizes),
                 )
                 frames += 1
-                obs, _, terminated, _, info = env.step(action)
-                if terminated:
-                    break
+                info = step.info
             counts["successes"] += bool(info["is_success"])
             if info["is_success"] or keep_failed:
                 counts["frames"] += frames
@@ -98,11 +92,11 @@ def collect(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lerobot_egox.envs.registration import EMBODIMENT_NAMES, TASK_NAMES, VARIANTS
+    from lerobot_egox.envs.registration import EMBODIMENTS, TASKS, VARIANTS
 
     parser = argparse.ArgumentParser(prog="egox-collect", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--embodiment", required=True, choices=EMBODIMENT_NAMES)
-    parser.add_argument("--task", required=True, choices=TASK_NAMES)
+    parser.add_argument("--embodiment", required=True, choices=list(EMBODIMENTS))
+    parser.add_argument("--task", required=True, choices=list(TASKS))
     parser.add_argument("--variant", default="id", choices=VARIANTS)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--root", required=True, help="dataset directory to create (must not exist)")

@@ -1,23 +1,14 @@
-import numpy as np
 import pytest
 
 from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts import make_expert
-from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, SIMULATED
+from lerobot_egox.envs.registration import SIMULATED
+from lerobot_egox.envs.rollout import final_info
 
 PAIRS = [(emb, task) for emb, tasks in SIMULATED.items() for task in tasks]
 
 
 def run_expert(embodiment: str, task: str, variant: str, seed: int) -> dict:
-    env = EgoXEnv(embodiment, task, variant, obs_type="agent_pos")
-    env.reset(seed=seed)
-    expert = make_expert(env, np.random.default_rng(seed))
-    info = {}
-    for _ in range(DEFAULT_EPISODE_STEPS[task]):
-        _, _, terminated, _, info = env.step(expert.act())
-        if terminated:
-            break
-    return info
+    return final_info(EgoXEnv(embodiment, task, variant, obs_type="agent_pos"), seed)
 
 
 @pytest.mark.parametrize(("embodiment", "task"), PAIRS)

@@ -12,11 +12,14 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lerobot_egox import geometry, layout
-from lerobot_egox.envs.egox_env import EgoXEnv
+
+if TYPE_CHECKING:
+    from lerobot_egox.envs.egox_env import EgoXEnv
 
 SPEED = 0.3  # m/s of the end effector between key poses
 UP = np.array([0.0, 0.0, 1.0])

@@ -3,14 +3,19 @@ and the Scoop handle grasped with the right hand closer to the palm."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from lerobot_egox.envs import scoop
-from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import SCOOP_MARGIN, SPEED, UP, Expert, yaw_of
-from lerobot_egox.envs.experts.scoop import ScoopExpert
+from lerobot_egox.envs.dish import DISH
+from lerobot_egox.envs.experts.base import SPEED
+from lerobot_egox.envs.experts.scoop import ScoopExpert, ScoopTuning
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
+
+if TYPE_CHECKING:
+    from lerobot_egox.envs.egox_env import EgoXEnv
 
 SORT_SPEEDUP = 1.35
 RELEASE_CLEARANCE = 0.02  # the block's bottom above the table when the hand opens in a container (floor + 1.4 cm)
@@ -90,81 +95,42 @@ class G1ScoopExpert(ScoopExpert):
     then drags with its lip on the floor at about 0.5 rad. The drag pushes the litter ahead of the lip to the far
     wall, where the lip stops just short of the wall and the dish tips back over the pile."""
 
-    HANDLE_DEPTH = 0.02  # palm face above the handle's centre line
-    DRAG_CLEARANCE = -0.02  # planned into the floor: the handle wedges in the loop
-    LIP_PITCH = 0.6  # rad, front-down while dragging (planned; about 0.5 reached)
-    END_GAP = 0.003  # the lip's planned gap to the far wall at the end of the drag
-    TIP_BACK = (-0.7, 0.08)  # tipped back far: the scoop sags front-down in the loose grasp when lifted
-    LIFT_SPEED = 0.08  # m/s of the dish's first rise out of the box: a jerk swings the scoop in the loose grasp
-    TIP_LIFT = 0.005  # the lip above the drag height once tipped back
-    LANES = (-0.032, 0.012)  # the curled fingers reach past the dish on +y: the lanes keep them off the +y wall
-    LANE_STEPS = 12  # candidate lanes (within LANES) for the passes after the first
-    TRANSIT_GAIN = 1.3  # speed-up of the scoop's moves outside the litter
-    EXTRA_PASS_BEFORE = 280  # the faster transit moves fit an extra pass started this late
+    TUNING = ScoopTuning(
+        lanes=(-0.032, 0.012),  # the curled fingers reach past the dish on +y: the lanes keep them off the +y wall
+        extra_lanes=(-0.032, 0.012, 12),
+        later_passes_fullest=True,
+        enough_skips_passes=True,
+        handle_depth=0.02,  # palm face above the handle's centre line
+        lip_pitch=0.6,  # front-down while dragging (planned; about 0.5 reached)
+        drag_clearance=-0.02,  # planned into the floor: the handle wedges in the loop
+        tip_back=-0.7,  # tipped back far: the scoop sags front-down in the loose grasp when lifted
+        tip_speed=0.08,
+        transit_gain=1.3,
+        extra_pass_before=280,  # the faster transit moves fit an extra pass started this late
+    )
+    END_GAP = 0.003  # m, the lip's planned gap to the far wall at the end of the drag
+    TIP_LIFT = 0.005  # m, the lip above the drag height once tipped back
+    FIRST_LIFT = (0.01, 0.03, 0.08)  # m back, m above the rim, m/s: the dish's first rise out of the box is slow (a
+    # jerk swings the scoop in the loose grasp)
 
-    def plan(self) -> bool:
-        task, model, data = self.env.task_obj, self.env.model, self.env.data
-        if self._phase == "scoop" and task.in_bin(model, data).mean() >= SCOOP_MARGIN * task.success_fraction:
-            self._phase = "return"  # enough in the bin already: the remaining planned passes are skipped
-        if self._phase == "scoop" and len(self._lanes) < len(self.LANES):
-            self._lanes = [self._extra_lane() for _ in self._lanes]  # after the first pass: the fullest lane
-        if self._phase != "grasp":
-            return super().plan()
-        scoop_pose = self._scoop()
-        grip = scoop_pose[:3, :3] @ np.array([scoop.GRIP_X, 0.0, scoop.GRIP_Z]) + scoop_pose[:3, 3]
-        rot = self.palm_down(yaw_of(scoop_pose[:3, :3]) + np.pi / 2)  # fingers across the handle
-        self.move(grip + UP * (self.HANDLE_DEPTH + 0.08) + self.jitter(), rot, 0.0)
-        self.move(grip + UP * self.HANDLE_DEPTH + self.jitter(0.002), speed=0.2)
-        self.grip(1.0, steps=10)
-        self.move(grip + UP * (self.HANDLE_DEPTH + 0.07), speed=0.15)
-        self._phase = "grasped"
-        return True
+    def _drag_end_x(self, box: np.ndarray, lip_pitch: float) -> float:
+        """The drag ends with the pitched dish's lip :attr:`END_GAP` short of the far wall."""
+        return box[0] + scoop.BOX_INNER[0] - DISH[0] * np.cos(lip_pitch) - self.END_GAP
 
-    def _extra_lane(self) -> float:
-        """Of :attr:`LANE_STEPS` lanes spanning :attr:`LANES`, the one whose dish-wide strip holds the most
-        particles still in the box (privileged positions), with a random pick among equally full lanes."""
-        task, model, data = self.env.task_obj, self.env.model, self.env.data
-        rel = task.particle_positions(data) - task.box_pos(model, data)
-        in_box = (np.abs(rel[:, 0]) < scoop.BOX_INNER[0]) & (np.abs(rel[:, 1]) < scoop.BOX_INNER[1])
-        in_box &= rel[:, 2] < scoop.BOX_HEIGHT
-        lanes = np.linspace(*self.LANES, self.LANE_STEPS)
-        counts = np.array([(in_box & (np.abs(rel[:, 1] - lane) < scoop.DISH[1] - 0.005)).sum() for lane in lanes])
-        return float(self.rng.choice(lanes[counts == counts.max()]))
-
-    def _scoop_pass(self, lane: float) -> None:
-        """:meth:`ScoopExpert._scoop_pass` with the dish pitched :attr:`LIP_PITCH` front-down and pressed
-        :attr:`DRAG_CLEARANCE` into the floor while dragging, the drag ending with the lip :attr:`END_GAP` short of
-        the far wall, and the moves outside the litter :attr:`TRANSIT_GAIN` times faster."""
-        task, model, data = self.env.task_obj, self.env.model, self.env.data
-        box = task.box_pos(model, data)
-        floor = box[2] + scoop.BOX_WALL
-        dx = scoop.DISH[0]
-        fast = self.TRANSIT_GAIN
-        lip_pitch = self.LIP_PITCH + self.rng.uniform(-0.03, 0.03)
-        start_x = box[0] - scoop.BOX_INNER[0] + dx + 0.008
-        end_x = box[0] + scoop.BOX_INNER[0] - dx * np.cos(lip_pitch) - self.END_GAP
-        y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
-        low = floor + dx * np.sin(lip_pitch) + self.DRAG_CLEARANCE
-        top = box[2] + scoop.BOX_HEIGHT
-        self._move_scoop([start_x, y, top + 0.05], lip_pitch, speed=0.25 * fast)
-        self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
-        self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
-        tip_pitch, tip_speed = self.TIP_BACK
-        # Tip back with the dish frame planned as if it turned about the lip on the floor, i.e. below the floor: the
-        # rear edge is pressed down (the grasp gives), which keeps the pile at the far wall sliding into the dish.
-        tip_z = floor + self.DRAG_CLEARANCE + self.TIP_LIFT + dx * np.sin(tip_pitch)
-        self._move_scoop([end_x + dx * (np.cos(lip_pitch) - np.cos(tip_pitch)), y, tip_z], tip_pitch, speed=tip_speed)
-        self._move_scoop([end_x - 0.01, y, top + 0.03], tip_pitch, speed=self.LIFT_SPEED)  # no swing in the grasp
-        self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
-        bin_pos = task.bin_pos(model, data)
-        over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + 0.07]
-        self._move_scoop(over, -0.4, speed=0.25 * fast)
-        self._move_scoop(over, 0.9 + self.rng.uniform(-0.1, 0.1), speed=0.2 * fast)
-        self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2 * fast)
+    def _tip_back(self, end_x: float, y: float, low: float, lip_pitch: float) -> None:
+        """Tip back with the dish frame planned as if it turned about the lip on the floor, i.e. below the floor: the
+        rear edge is pressed down (the grasp gives), which keeps the pile at the far wall sliding into the dish;
+        then rise slowly out of the litter."""
+        tuning, dx = self.TUNING, DISH[0]
+        box = self.env.task_obj.box_pos(self.env.model, self.env.data)
+        floor, top = box[2] + scoop.BOX_WALL, box[2] + scoop.BOX_HEIGHT
+        tip_pitch = tuning.tip_back
+        tip_z = floor + tuning.drag_clearance + self.TIP_LIFT + dx * np.sin(tip_pitch)
+        tipped = [end_x + dx * (np.cos(lip_pitch) - np.cos(tip_pitch)), y, tip_z]
+        self._move_scoop(tipped, tip_pitch, speed=tuning.tip_speed)
+        back, height, speed = self.FIRST_LIFT
+        self._move_scoop([end_x - back, y, top + height], tip_pitch, speed=speed)
 
 
-def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
-    """The G1 expert of an env's task."""
-    if env.task == "scoop":
-        return G1ScoopExpert(env, rng, side="right")
-    return G1SortExpert(env, rng)
+# The expert of each task, by task name (registered in lerobot_egox.envs.registration).
+EXPERTS = {"sort": G1SortExpert, "scoop": G1ScoopExpert}

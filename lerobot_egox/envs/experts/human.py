@@ -7,16 +7,20 @@ side of the block's way moves it, :meth:`SortExpert.side_for`); the right hand s
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from lerobot_egox import geometry
 from lerobot_egox.envs import scoop
-from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import BODY, SCOOP_MARGIN, SPEED, Expert, yaw_of
-from lerobot_egox.envs.experts.scoop import ScoopExpert, ToolScoopExpert
+from lerobot_egox.envs.experts.base import BODY, SPEED, Expert, yaw_of
+from lerobot_egox.envs.experts.scoop import DRAG_SPEED, ScoopExpert, ScoopTuning, ToolScoopExpert
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.robots import human
+
+if TYPE_CHECKING:
+    from lerobot_egox.envs.egox_env import EgoXEnv
 
 GAZE_SHIFT = 0.1  # m: a hand key pose this far (horizontally) from the gaze point draws the gaze there first
 YAW_GAIN = 0.7  # the head turns this fraction of the way toward the gaze point (the eyes do the rest) ...
@@ -25,7 +29,6 @@ SWAY = (0.008, 0.03)  # m, rad: uniform random sway of each head key pose (posit
 IDLE_LEFT_HAND = np.array([0.2, 0.4, TABLE_HEIGHT + 0.1])  # palm centre of the left hand while the right scoops
 TRANSIT_SPEED = 0.45  # m/s of a hand moving between places (the experts' default is 0.3)
 SCOOP_TRANSIT_GAIN = 1.4
-DRAG_SPEED = 0.1  # m/s: the Scoop expert's drag through the litter (and here the tip-back), kept as planned
 BACK_CLEARANCE = 0.003  # m: the back edge of a tipped-back dish above the box floor
 HAND_BELOW_PALM = 0.06  # m: how far the fingers of a hand holding the scoop reach below its palm
 HEAD_SPEED = 0.4  # m/s (plus 0.1 m per rad) of the head between its key poses
@@ -71,11 +74,14 @@ class HumanScoopExpert(GazeMixin, ScoopExpert):
     dragging (the hand then presses it down with bounded force), and the dish is tipped back further
     at the far wall (it sags back about 0.1 rad in the hand while lifting its catch)."""
 
-    DRAG_CLEARANCE = -0.003
-    TIP_BACK = (-0.65, DRAG_SPEED)
-    EXTRA_PASS_BEFORE = 280  # a human pass is short enough to fit an extra pass started this late
-    LANE_RANGE, LANE_STEPS = ToolScoopExpert.LANE_RANGE, ToolScoopExpert.LANE_STEPS
-    _extra_lane = ToolScoopExpert._extra_lane  # extra passes along the fullest lane
+    TUNING = ScoopTuning(
+        extra_lanes=ToolScoopExpert.TUNING.extra_lanes,  # extra passes along the fullest lane
+        enough_skips_passes=True,
+        drag_clearance=-0.003,
+        tip_back=-0.65,
+        tip_speed=DRAG_SPEED,
+        extra_pass_before=280,  # a human pass is short enough to fit an extra pass started this late
+    )
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = "right") -> None:
         super().__init__(env, rng, side)
@@ -102,14 +108,11 @@ class HumanScoopExpert(GazeMixin, ScoopExpert):
             self.move(IDLE_LEFT_HAND + self.jitter(0.01), speed=0.6)
             self.use("right")
             return True
-        task, model, data = self.env.task_obj, self.env.model, self.env.data
-        if self._phase == "scoop" and task.in_bin(model, data).mean() >= SCOOP_MARGIN * task.success_fraction:
-            self._phase = "return"  # enough in the bin already: the remaining planned passes are skipped
         return super().plan()
 
 
-def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
-    """The human expert of the env's task."""
-    if env.task == "scoop":
-        return HumanScoopExpert(env, rng)
-    return HumanSortExpert(env, rng)
+# The expert of each task, by task name (registered in lerobot_egox.envs.registration).
+EXPERTS = {
+    "sort": HumanSortExpert,
+    "scoop": HumanScoopExpert,
+}

@@ -10,17 +10,26 @@ the gripper leaned forward about its closing axis, so grasps are top-down and ca
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lerobot_egox import geometry
-from lerobot_egox.envs import scoop
-from lerobot_egox.envs.egox_env import EgoXEnv
-from lerobot_egox.envs.experts.base import BODY, SCOOP_MARGIN, SPEED, UP, Expert, KeyPose, face_yaw, yaw_of
-from lerobot_egox.envs.experts.scoop import ScoopExpert, ToolScoopExpert
+from lerobot_egox.envs.experts.base import BODY, SPEED, Expert, KeyPose, face_yaw, yaw_of
+from lerobot_egox.envs.experts.scoop import (
+    CARRY_PITCH,
+    POUR_JITTER,
+    POUR_PITCH,
+    ScoopExpert,
+    ScoopTuning,
+    ToolScoopExpert,
+)
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.sort import CONTAINER_INNER, Block
+
+if TYPE_CHECKING:
+    from lerobot_egox.envs.egox_env import EgoXEnv
 
 WALK_SPEED = 0.3  # m/s of the trunk
 GRASP_REACH = 0.22  # gripper ahead of the front-right thigh joint when grasping a block ...
@@ -239,85 +248,53 @@ class LocoManScoopExpert(Walker, ScoopExpert):
     scoop down (:class:`ScoopExpert` otherwise)."""
 
     SHOULDER_MAX_X = 0.23  # the litter box's near wall is at x 0.284 at the nearest
-    LANES = (0.0,)  # one planned pass along the middle; extra passes along the fullest lane while short of the
-    LAST_PASS_BEFORE = 290  # margin (:class:`ScoopExpert`), or later, up to this step, while short of success
+    TUNING = ScoopTuning(
+        lanes=(0.0,),  # one planned pass along the middle; extra passes along the fullest lane while short of the
+        extra_lanes=(-0.03, 0.03, 13),  # margin, or later (up to last_pass_before) while short of success; the
+        # dish (half width 3.65 cm) stays clear of the box's side walls
+        measure_each_pass=True,  # the scoop may turn in the gripper during a pass
+        handle_approach=0.04,
+        drag_clearance=-0.004,  # the lip is planned into the floor: the dish gives way a little in the gripper
+        tip_back=ToolScoopExpert.TUNING.tip_back,  # a gripper holds the scoop stiffly: tip back far and slowly,
+        tip_speed=ToolScoopExpert.TUNING.tip_speed,  # like a tool ...
+        tip_rise=0.028,  # ... rising enough that its back edge stays off the floor
+        pour_height=0.03,
+        last_pass_before=290,
+    )
     HANDLE_REACH = 0.14  # the gripper ahead of the front-right thigh joint at the handle ...
     DRAG_REACH = 0.12  # ... at the start of a drag (the dish is further ahead) ...
     POUR_REACH = 0.1  # ... and pouring over the bin
-    POUR_HEIGHT = 0.03  # the scoop frame above the bin's rim while pouring
-    DRAG_CLEARANCE = -0.004  # the lip is planned into the floor: the dish gives way a little in the gripper
-    TIP_RISE = 0.028  # the dish rises this much while it tips back at the far wall: its back edge stays off the floor
-    TIP_BACK = ToolScoopExpert.TIP_BACK  # a gripper holds the scoop stiffly: tip back far and slowly, like a tool
-    LANE_RANGE, LANE_STEPS = 0.03, 13  # the dish (half width 3.65 cm) stays clear of the box's side walls
-    _extra_lane = ToolScoopExpert._extra_lane  # extra passes along the fullest lane
-
-    def _scoop_hand(self, pos, pitch: float) -> tuple[np.ndarray, np.ndarray]:
-        """The gripper pose that puts the scoop frame at ``pos`` with the dish pitched ``pitch`` (front down)."""
-        world_palm = geometry.se3(geometry.rot_y(pitch), np.asarray(pos, dtype=float)) @ self._scoop_from_palm
-        return world_palm[:3, 3], world_palm[:3, :3]
 
     def _walk_scoop(self, pos, pitch: float, reach: float, shoulder_at: np.ndarray | None = None) -> None:
         """Walk to put the front-right thigh joint ``reach`` behind the gripper pose of the scoop pose (``pos``,
         ``pitch``), or behind ``shoulder_at``, while the gripper brings the scoop there."""
-        hand_pos, hand_rot = self._scoop_hand(pos, pitch)
+        hand_pos, hand_rot = self._hand_for_scoop(pos, pitch)
         ahead = hand_pos if shoulder_at is None else shoulder_at
         offset = np.array([-reach + self.rng.uniform(-0.01, 0.01), self.rng.uniform(-0.01, 0.01)])
         self.walk(ahead[:2] + offset, self.walk_yaw(), hand=(hand_pos, hand_rot, self._last().grip))
 
-    def plan(self) -> bool:
-        if self._phase == "grasp":
-            depth = self.ee.grasp_depth
-            scoop_pose = self._scoop()
-            grip = geometry.transform_points(scoop_pose, np.array([[scoop.GRIP_X, 0.0, scoop.GRIP_Z]]))[0]
-            rot = self.palm_down(yaw_of(scoop_pose[:3, :3]) + np.pi / 2)  # jaws across the handle
-            above = grip + UP * (depth + 0.04) + self.jitter()
-            shoulder = grip[:2] + np.array([-self.HANDLE_REACH + self.rng.uniform(-0.01, 0.01), 0.0])
-            self.walk(shoulder, self.walk_yaw(), hand=(above, rot, 0.0))
-            self.move(grip + UP * depth + self.jitter(0.002), speed=0.2)
-            self.grip(1.0, steps=10)
-            self.move(grip + UP * (depth + 0.07), speed=0.15)
-            self._phase = "grasped"
-            return True
-        if self._phase == "return":
-            task, model, data = self.env.task_obj, self.env.model, self.env.data
-            in_bin = task.in_bin(model, data).mean()
-            short = in_bin < SCOOP_MARGIN * task.success_fraction and self.steps < self.EXTRA_PASS_BEFORE
-            if not short and in_bin < task.success_fraction and self.steps < self.LAST_PASS_BEFORE:
-                self._scoop_pass(self._extra_lane())
-                return True
-            if not short:
-                self._walk_scoop(task.rest_pose(model, data) + UP * 0.06, 0.0, self.HANDLE_REACH)
-                self._phase = "lower"
-                return True
-        return super().plan()
+    def approach_handle(self, handle: np.ndarray, above: np.ndarray, rot: np.ndarray) -> None:
+        """Walk behind the handle while reaching over it."""
+        shoulder = handle[:2] + np.array([-self.HANDLE_REACH + self.rng.uniform(-0.01, 0.01), 0.0])
+        self.walk(shoulder, self.walk_yaw(), hand=(above, rot, 0.0))
 
-    def _scoop_pass(self, lane: float) -> None:
-        """:meth:`ScoopExpert._scoop_pass`, walking behind the lane first and behind the bin before pouring."""
-        task, model, data = self.env.task_obj, self.env.model, self.env.data
-        self._measure_grasp()  # the scoop may have turned in the gripper during the last pass
-        box = task.box_pos(model, data)
-        floor = box[2] + scoop.BOX_WALL
-        dx = scoop.DISH[0]
-        lip_pitch = 0.12 + self.rng.uniform(-0.03, 0.03)
-        start_x = box[0] - scoop.BOX_INNER[0] + dx + 0.008
-        end_x = box[0] + scoop.BOX_INNER[0] - dx - 0.012
-        y = box[1] + lane + self.rng.uniform(-0.005, 0.005)
-        low = floor + dx * np.sin(lip_pitch) + self.DRAG_CLEARANCE
-        top = box[2] + scoop.BOX_HEIGHT
-        self._walk_scoop([start_x, y, top + 0.05], lip_pitch, self.DRAG_REACH)
-        self._move_scoop([start_x, y, low], lip_pitch, speed=0.12)
-        self._move_scoop([end_x, y, low], lip_pitch, speed=0.1)
-        tip_pitch, tip_speed = self.TIP_BACK
-        self._move_scoop([end_x, y, low + self.TIP_RISE], tip_pitch, speed=tip_speed)
-        self._move_scoop([end_x - 0.02, y, top + 0.1], tip_pitch, speed=0.2)
-        bin_pos = task.bin_pos(model, data)
-        over = [bin_pos[0] - 0.03, bin_pos[1], bin_pos[2] + scoop.BIN_HEIGHT + self.POUR_HEIGHT]
-        pour = 0.9 + self.rng.uniform(-0.1, 0.1)
-        self._walk_scoop(over, -0.4, self.POUR_REACH, shoulder_at=self._scoop_hand(over, pour)[0])
-        self._move_scoop(over, pour, speed=0.2)
-        self._move_scoop([over[0], over[1], over[2] + 0.02], -0.2, speed=0.2)
+    def enter_lane(self, pos, pitch: float) -> None:
+        """Walk behind the lane while bringing the dish over the near wall."""
+        self._walk_scoop(pos, pitch, self.DRAG_REACH)
+
+    def over_bin(self, over) -> float:
+        """Walk behind the bin while lifting the dish over it."""
+        pour = POUR_PITCH + self.rng.uniform(-POUR_JITTER, POUR_JITTER)
+        self._walk_scoop(over, CARRY_PITCH, self.POUR_REACH, shoulder_at=self._hand_for_scoop(over, pour)[0])
+        return pour
+
+    def return_scoop(self, pos) -> None:
+        """Walk back behind the ledge."""
+        self._walk_scoop(pos, 0.0, self.HANDLE_REACH)
 
 
-def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
-    """The LocoMan expert of the env's task."""
-    return (LocoManScoopExpert if env.task == "scoop" else LocoManSortExpert)(env, rng)
+# The expert of each task, by task name (registered in lerobot_egox.envs.registration).
+EXPERTS = {
+    "sort": LocoManSortExpert,
+    "scoop": LocoManScoopExpert,
+}

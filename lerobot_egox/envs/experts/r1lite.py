@@ -7,15 +7,19 @@ along), so that a resting arm stays in its ready posture wherever the base goes.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from lerobot_egox import geometry
-from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.experts.base import BODY, SPEED, Expert
-from lerobot_egox.envs.experts.scoop import ScoopExpert
+from lerobot_egox.envs.experts.scoop import ScoopExpert, ScoopTuning
 from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.robots.r1lite import START
+
+if TYPE_CHECKING:
+    from lerobot_egox.envs.egox_env import EgoXEnv
 
 STANCE_X = -0.18  # world x of the base at the table: its front stays behind the table's near edge
 BODY_SPEED = 0.3  # m/s of the base
@@ -152,7 +156,7 @@ class R1LiteScoopExpert(BodyRidingExpert, ScoopExpert):
 
     WORK_Y = -0.05  # world y of the base while grasping, scooping and returning the scoop
     POUR_Y = -0.06  # y of the base relative to the bin's while pouring
-    TIP_BACK = (-0.6, 0.1)  # the handle turns a little in the gripper under the load: aim further back
+    TUNING = ScoopTuning(tip_back=-0.6)  # the handle turns a little in the gripper under the load: aim further back
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
         super().__init__(env, rng, side)
@@ -178,8 +182,8 @@ class R1LiteScoopExpert(BodyRidingExpert, ScoopExpert):
         self._stand(self.WORK_Y)
 
 
-def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
-    """The R1 Lite expert of an env's task."""
-    if env.task == "scoop":
-        return R1LiteScoopExpert(env, rng, side="right")
-    return R1LiteSortExpert(env, rng)
+# The expert of each task, by task name (registered in lerobot_egox.envs.registration).
+EXPERTS = {
+    "sort": R1LiteSortExpert,
+    "scoop": R1LiteScoopExpert,
+}

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.experts.base import PRE_GRASP, SWEEP, Expert, face_yaw, yaw_of
 from lerobot_egox.envs.robot import TABLE_HEIGHT
+
+if TYPE_CHECKING:
+    from lerobot_egox.envs.egox_env import EgoXEnv
 
 HELD_HEIGHT = 0.05  # a block lifted less than this above its resting height after the lift was not grasped
 MAX_RETRIES = 2  # grasp attempts per block after the first

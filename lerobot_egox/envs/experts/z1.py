@@ -9,15 +9,19 @@ drops out over the front lip into the container; lift the dish clear and turn it
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from lerobot_egox import geometry
 from lerobot_egox.envs import scoop, sort
-from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.experts.base import UP, Expert, face_yaw, yaw_of
 from lerobot_egox.envs.experts.scoop import ToolScoopExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.robots.z1 import BASE_POS, TOOL_PITCH
+
+if TYPE_CHECKING:
+    from lerobot_egox.envs.egox_env import EgoXEnv
 
 DISH_HALF_LENGTH, DISH_HALF_WIDTH, _ = scoop.DISH
 CONTAINER_HALF = sort.CONTAINER_INNER + 0.006  # outer half width of a container (6 mm walls)
@@ -217,8 +221,8 @@ class ToolSortExpert(Expert):
         self.move(over + UP * 0.05, carry, speed=self.ROLL_SPEED)
 
 
-def make_expert(env: EgoXEnv, rng: np.random.Generator) -> Expert:
-    """The Z1 expert of an env's task (after ``env.reset``)."""
-    if env.task == "scoop":
-        return ToolScoopExpert(env, rng)
-    return ToolSortExpert(env, rng)
+# The expert of each task, by task name (registered in lerobot_egox.envs.registration).
+EXPERTS = {
+    "sort": ToolSortExpert,
+    "scoop": ToolScoopExpert,
+}

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs.dish import DISH, DISH_WALL, dish_geoms
 from lerobot_egox.envs.robot import TABLE_HEIGHT, EndEffector, RobotModel, camera_mount_xml
 from lerobot_egox.envs.robots.xarm7 import CAMERA_POS, CAMERA_TARGET
-from lerobot_egox.envs.scoop import DISH, DISH_WALL, dish_geoms
 
 RANGES = {
     "joint1": (-2.618, 2.618),

@@ -7,7 +7,8 @@ import pytest
 from lerobot_egox import geometry, layout
 from lerobot_egox.envs.egox_env import EgoXEnv, model_qadr
 from lerobot_egox.envs.experts.base import PALM_DOWN
-from lerobot_egox.envs.robots import build_robot, g1, inspire_hand
+from lerobot_egox.envs.registration import simulated_embodiment
+from lerobot_egox.envs.robots import g1, inspire_hand
 from lerobot_egox.envs.scene import model_xml
 
 
@@ -36,7 +37,7 @@ def hold_with(env: EgoXEnv, obs: dict, side: str, keypoints: np.ndarray | None =
 
 
 def test_model_uses_the_spec_names_and_real_arm_ranges():
-    robot = build_robot("g1")
+    robot = simulated_embodiment("g1").robot
     model = mujoco.MjModel.from_xml_string(model_xml(robot))
     for joint in (*robot.spec.joint_names, *robot.spec.ee_joint_names):
         assert model.actuator(joint).trnid[0] == model.joint(joint).id
