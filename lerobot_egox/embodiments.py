@@ -1,7 +1,9 @@
 """The embodiment registry: one spec per embodiment says which EgoX slots it fills and what their dimensions mean.
 
-Adding an embodiment is adding one :class:`EmbodimentSpec` to :data:`EMBODIMENTS` with the next free id. Ids are
-part of the data contract: never renumber an existing embodiment.
+Adding an embodiment is adding one :class:`EmbodimentSpec` to :data:`EMBODIMENTS` with the next free id (or, from
+outside this package, :func:`add_embodiment`). Ids are part of the data contract: never renumber an existing
+embodiment. A simulated embodiment is then registered with its robot model in
+:mod:`lerobot_egox.envs.registration` under the same name (see ``docs/extending.md``).
 """
 
 from __future__ import annotations
@@ -187,6 +189,23 @@ EMBODIMENTS: dict[str, EmbodimentSpec] = {
 
 _BY_ID = {spec.id: spec for spec in EMBODIMENTS.values()}
 assert len(_BY_ID) == len(EMBODIMENTS), "embodiment ids must be unique"
+
+
+def add_embodiment(spec: EmbodimentSpec) -> None:
+    """Add a spec to the registry; ValueError if its name or id is taken (the next free id: :func:`next_free_id`)."""
+    if spec.name in EMBODIMENTS:
+        raise ValueError(f"embodiment name {spec.name!r} is taken")
+    if spec.id in _BY_ID:
+        raise ValueError(
+            f"embodiment id {spec.id} is taken by {_BY_ID[spec.id].name!r}; the next free id is {next_free_id()}"
+        )
+    EMBODIMENTS[spec.name] = spec
+    _BY_ID[spec.id] = spec
+
+
+def next_free_id() -> int:
+    """The id a new embodiment gets: one more than the largest registered."""
+    return max(_BY_ID) + 1
 
 
 def get_embodiment(name: str) -> EmbodimentSpec:
