@@ -110,9 +110,9 @@ class Controller:
         chain[dofs, np.arange(len(ids))] = 1.0
         leader = {j: i for i, j in enumerate(ee.ee_joints)}
         followers = []
-        for follower, lead, ratio, offset in ee.coupled:
-            chain[kin.jnt_dofadr[kin.joint(follower).id], leader[lead]] = ratio
-            followers.append((kin.jnt_qposadr[kin.joint(follower).id], leader[lead], ratio, offset))
+        for coupling in ee.coupled:
+            chain[kin.jnt_dofadr[kin.joint(coupling.follower).id], leader[coupling.leader]] = coupling.ratio
+            followers.append((kin.jnt_qposadr[kin.joint(coupling.follower).id], leader[coupling.leader], coupling))
         return {
             "qpos": kin.jnt_qposadr[ids],
             "lo": kin.jnt_range[ids, 0],
@@ -246,8 +246,8 @@ class Controller:
         kin = self._retarget[ee.side]
         qpos = self.configuration.q.copy()
         qpos[kin["qpos"]] = ee_q
-        for address, leader, ratio, offset in kin["followers"]:
-            qpos[address] = offset + ratio * ee_q[leader]
+        for address, leader, coupling in kin["followers"]:
+            qpos[address] = coupling.follower_position(ee_q[leader])
         self.kin_data.qpos[:] = qpos
         mujoco.mj_kinematics(self.kin, self.kin_data)
         mujoco.mj_comPos(self.kin, self.kin_data)

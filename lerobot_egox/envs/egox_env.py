@@ -104,9 +104,9 @@ class EgoXEnv(gym.Env):
         for joint, value in self.robot.home.items():
             self.data.qpos[model_qadr(self.model, joint)] = value
         for ee in self.robot.end_effectors:
-            for follower, leader, ratio, offset in ee.coupled:
-                q_leader = self.data.qpos[model_qadr(self.model, leader)]
-                self.data.qpos[model_qadr(self.model, follower)] = offset + ratio * q_leader
+            for coupling in ee.coupled:
+                q_leader = self.data.qpos[model_qadr(self.model, coupling.leader)]
+                self.data.qpos[model_qadr(self.model, coupling.follower)] = coupling.follower_position(q_leader)
         self.task_obj.reset(self.model, self.data, self.np_random)
         mujoco.mj_forward(self.model, self.data)
         self.controller.reset(self.data, self.world_from_fu())

@@ -82,7 +82,8 @@ def missing_names(robot: RobotModel, model: mujoco.MjModel) -> dict[str, list[st
         mujoco.mjtObj.mjOBJ_BODY: [b for b in (robot.body_frame, robot.tool_body) if b],
         mujoco.mjtObj.mjOBJ_CAMERA: [robot.camera],
     }
-    wanted[mujoco.mjtObj.mjOBJ_JOINT] += [j for ee in robot.end_effectors for c in ee.coupled for j in c[:2]]
+    couplings = [c for ee in robot.end_effectors for c in ee.coupled]
+    wanted[mujoco.mjtObj.mjOBJ_JOINT] += [j for c in couplings for j in (c.follower, c.leader)]
     missing = {}
     for kind, names in wanted.items():
         lacking = sorted({n for n in names if mujoco.mj_name2id(model, kind, n) < 0})

@@ -7,6 +7,7 @@ actions into actuator targets for any of them and :mod:`lerobot_egox.envs.scene`
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -16,17 +17,29 @@ from lerobot_egox.geometry import quat_from_matrix
 TABLE_HEIGHT = 0.75  # world z of the table top, metres
 
 
+class Coupling(NamedTuple):
+    """A passive joint that follows an EE joint: ``q_follower = offset + ratio * q_leader``. The MJCF holds it with
+    a joint equality (:func:`coupling_xml`); resets and the controller's kinematics use
+    :meth:`follower_position`."""
+
+    follower: str
+    leader: str
+    ratio: float
+    offset: float = 0.0
+
+    def follower_position(self, q_leader: float) -> float:
+        return self.offset + self.ratio * q_leader
+
+
 @dataclass(frozen=True)
 class EndEffector:
     """One arm and its end effector.
 
     ``arm_joints`` are moved by IK toward the EE pose target at site ``ee_site``; ``ee_joints`` (hand or gripper,
     in the embodiment spec's order for this side) are set from EE link keypoint targets; ``keypoint_sites`` are
-    the sites whose positions in the EE frame are the EE link keypoints (spec order). ``coupled`` lists passive
-    joints that follow an EE joint, as ``(follower, leader, ratio, offset)`` with
-    ``q_follower = offset + ratio * q_leader`` (an MJCF joint equality, see :func:`coupling_xml`; the controller's
-    kinematics apply the same law). ``grasp_depth`` is the EE height above a grasped object's centre in a
-    top-down grasp, used by experts.
+    the sites whose positions in the EE frame are the EE link keypoints (spec order). ``coupled`` lists the
+    passive joints that follow an EE joint (:class:`Coupling`). ``grasp_depth`` is the EE height above a grasped
+    object's centre in a top-down grasp, used by experts.
 
     EE frame convention, shared by every embodiment so that experts work on all of them: z is the approach
     direction (it points down in a top-down grasp: out of a palm, along a gripper's fingers), x is the closing
@@ -40,7 +53,7 @@ class EndEffector:
     ee_joints: tuple[str, ...] = ()
     open_posture: tuple[float, ...] = ()
     closed_posture: tuple[float, ...] = ()
-    coupled: tuple[tuple[str, str, float, float], ...] = ()
+    coupled: tuple[Coupling, ...] = ()
     grasp_depth: float = 0.0
 
 
@@ -91,9 +104,9 @@ class RobotModel:
 def coupling_xml(effectors: tuple[EndEffector, ...]) -> str:
     """MJCF joint equalities for the coupled (passive) joints of ``effectors``."""
     rows = [
-        f'<joint joint1="{follower}" joint2="{leader}" polycoef="{offset} {ratio} 0 0 0" solref="0.005 1"/>'
+        f'<joint joint1="{c.follower}" joint2="{c.leader}" polycoef="{c.offset} {c.ratio} 0 0 0" solref="0.005 1"/>'
         for ee in effectors
-        for follower, leader, ratio, offset in ee.coupled
+        for c in ee.coupled
     ]
     return f"<equality>{''.join(rows)}</equality>" if rows else ""
 

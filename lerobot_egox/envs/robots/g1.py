@@ -10,9 +10,12 @@ so the head camera, and F_u with it, stays still while the arms work. The hands 
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs import mjcf
 from lerobot_egox.envs.robot import RobotModel, coupling_xml
 from lerobot_egox.envs.robots import inspire_hand
 from lerobot_egox.geometry import quat_from_matrix
@@ -82,8 +85,7 @@ def _range(side: str, joint: str) -> tuple[float, float]:
     return (-hi, -lo) if side == "right" and joint in MIRRORED else (lo, hi)
 
 
-def _joint(name: str, axis: str, limits: tuple[float, float]) -> str:
-    return f'<joint name="{name}" axis="{axis}" range="{limits[0]} {limits[1]}" armature="0.02" damping="0.5"/>'
+_joint = partial(mjcf.joint, armature=0.02, damping=0.5)
 
 
 def _capsule(name: str, fromto: tuple[float, ...], radius: float, mass: float, rgba: str = WHITE) -> str:
@@ -181,20 +183,17 @@ def build() -> RobotModel:
         f'<geom name="pelvis" type="box" size="0.06 0.11 0.05" {DARK}/>{legs}{waist}</body>'
     )
     effectors = tuple(inspire_hand.effector(side, arm_joint_names(side), GRASP_DEPTH) for side in SIDES)
-    actuators = "".join(
-        f'<position name="{j}" joint="{j}" kp="3000" dampratio="1" ctrlrange="{WAIST[j][1][0]} {WAIST[j][1][1]}"/>'
-        for j in WAIST
-    )
+    actuators = "".join(mjcf.position_servo(j, 3000, WAIST[j][1]) for j in WAIST)
     home: dict[str, float] = {"waist_yaw": 0.0, "waist_roll": 0.0, "waist_pitch": LEAN}
     for side in SIDES:
         for joint in ARM:
             name = f"{side}_{joint}"
             lo, hi = _range(side, joint)
-            actuators += f'<position name="{name}" joint="{name}" kp="1500" dampratio="1" ctrlrange="{lo} {hi}"/>'
+            actuators += mjcf.position_servo(name, 1500, (lo, hi))
             home[name] = HOME_ARM[joint] * (_side_sign(side) if joint in MIRRORED else 1.0)
         actuators += inspire_hand.actuators_xml(side)
         home |= inspire_hand.home(side)
-    excludes = "".join(f'<exclude body1="{a}" body2="{b}"/>' for a, b in _self_contact_excludes())
+    excludes = mjcf.excludes(_self_contact_excludes())
     excludes += "".join(inspire_hand.contact_exclude_xml(side, f"{side}_wrist_pitch_link") for side in SIDES)
     return RobotModel(
         spec=get_embodiment("g1"),

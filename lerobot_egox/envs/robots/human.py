@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs import mjcf
 from lerobot_egox.envs.robot import TABLE_HEIGHT, RobotModel, coupling_xml
 from lerobot_egox.envs.robots import human_hand
 
@@ -31,8 +32,7 @@ HEAD_CHAIN = (
 def head_xml() -> str:
     """The head body on its 4 joints, carrying the main camera (no geoms: the eyes see out of it)."""
     joints = "".join(
-        f'<joint name="{name}" type="{kind}" axis="{axis}" range="{lo} {hi}" armature="0.05"/>'
-        for name, kind, axis, (lo, hi), _ in HEAD_CHAIN
+        mjcf.joint(name, axis, limits, armature=0.05, kind=kind) for name, kind, axis, limits, _ in HEAD_CHAIN
     )
     # MuJoCo cameras look along their -z with y up: x_cam = world -y, y_cam tilted forward by the pitch.
     s, c = np.sin(GAZE_PITCH), np.cos(GAZE_PITCH)
@@ -48,10 +48,7 @@ def build() -> RobotModel:
     """The human model: head camera and two hands."""
     effectors = tuple(human_hand.effector(side) for side in ("left", "right"))
     worldbody = head_xml() + "".join(human_hand.wrist_xml(side, HOME_PALM[side]) for side in ("left", "right"))
-    actuators = "".join(
-        f'<position name="{name}" joint="{name}" kp="{kp}" dampratio="1" ctrlrange="{lo} {hi}"/>'
-        for name, _, _, (lo, hi), kp in HEAD_CHAIN
-    )
+    actuators = "".join(mjcf.position_servo(name, kp, limits) for name, _, _, limits, kp in HEAD_CHAIN)
     actuators += "".join(human_hand.actuators_xml(side) for side in ("left", "right"))
     home = {name: 0.0 for name, *_ in HEAD_CHAIN}
     for ee in effectors:

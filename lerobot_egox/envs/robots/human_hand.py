@@ -15,9 +15,12 @@ palm 9 x 8 cm, fingers 7-9 cm, thumb 10 cm from the carpometacarpal joint.
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
-from lerobot_egox.envs.robot import EndEffector
+from lerobot_egox.envs import mjcf
+from lerobot_egox.envs.robot import Coupling, EndEffector
 
 FINGERS = ("index", "middle", "ring", "little")
 # Knuckle (x along the palm, y across it from the thumb side) and segment lengths (proximal, middle, distal).
@@ -75,8 +78,7 @@ CONTACT = 'contype="2" conaffinity="1" condim="4" friction="1.5 0.02 0.002" solr
 SKIN = "0.87 0.68 0.55 1"
 
 
-def _joint(name: str, axis: str, limits: tuple[float, float]) -> str:
-    return f'<joint name="{name}" axis="{axis}" range="{limits[0]} {limits[1]}" armature="0.002" damping="0.05"/>'
+_joint = partial(mjcf.joint, armature=0.002, damping=0.05)  # finger joints: light, lightly damped
 
 
 def _chain(prefix: str, digit: str, joints: tuple[str, str, str], radius: float) -> str:
@@ -148,7 +150,7 @@ def wrist_joints(side: str) -> tuple[str, ...]:
 def wrist_xml(side: str, pos: tuple[float, float, float]) -> str:
     """A palm-down hand, fingers along world +x, its palm centre at world ``pos``, on its 6-DoF wrist chain."""
     joints = "".join(
-        f'<joint name="{side}_wrist_{suffix}" type="{kind}" axis="{axis}" range="{lo} {hi}" armature="0.02"/>'
+        mjcf.joint(f"{side}_wrist_{suffix}", axis, (lo, hi), armature=0.02, kind=kind)
         for suffix, kind, axis, (lo, hi), _ in WRIST_CHAIN
     )
     wx, wy, wz = WRIST
@@ -183,7 +185,7 @@ def effector(side: str) -> EndEffector:
         ee_joints=ee_joints(side),
         open_posture=posture(closed=False),
         closed_posture=posture(closed=True),
-        coupled=tuple((f"{side}_{f}_dip", f"{side}_{f}_pip", DIP_RATIO, 0.0) for f in FINGERS),
+        coupled=tuple(Coupling(f"{side}_{f}_dip", f"{side}_{f}_pip", DIP_RATIO, 0.0) for f in FINGERS),
         grasp_depth=0.065,
     )
 
@@ -191,12 +193,8 @@ def effector(side: str) -> EndEffector:
 def actuators_xml(side: str, kp: float = 60.0, force: float = 15.0) -> str:
     """Position servos: stiff ones on the wrist chain, force-limited ones on the hand joints."""
     wrist = "".join(
-        f'<position name="{side}_wrist_{suffix}" joint="{side}_wrist_{suffix}" kp="{stiffness}" dampratio="1" '
-        f'ctrlrange="{lo} {hi}"/>'
-        for suffix, _, _, (lo, hi), stiffness in WRIST_CHAIN
+        mjcf.position_servo(f"{side}_wrist_{suffix}", stiffness, limits)
+        for suffix, _, _, limits, stiffness in WRIST_CHAIN
     )
-    hand = "".join(
-        f'<position name="{j}" joint="{j}" kp="{kp}" dampratio="1" forcerange="{-force} {force}" ctrlrange="-1 2"/>'
-        for j in ee_joints(side)
-    )
+    hand = "".join(mjcf.position_servo(j, kp, (-1, 2), (-force, force)) for j in ee_joints(side))
     return wrist + hand

@@ -11,7 +11,10 @@ closing the hand squeezes an object between the finger pads and the thumb pad; t
 
 from __future__ import annotations
 
-from lerobot_egox.envs.robot import EndEffector
+from functools import partial
+
+from lerobot_egox.envs import mjcf
+from lerobot_egox.envs.robot import Coupling, EndEffector
 
 FINGERS = ("index", "middle", "ring", "pinky")
 FINGER_Y = {"index": 0.0285, "middle": 0.0095, "ring": -0.0095, "pinky": -0.0285}  # on the index side of +y
@@ -46,16 +49,15 @@ def keypoint_sites(side: str) -> tuple[str, ...]:
     return tuple(f"{side}_{d}_tip" for d in ("thumb", "index", "middle", "ring", "little"))
 
 
-def coupling(side: str) -> tuple[tuple[str, str, float, float], ...]:
+def coupling(side: str) -> tuple[Coupling, ...]:
     """The :attr:`EndEffector.coupled` entries of ``side``'s hand."""
     ratio, offset = FINGER_COUPLING
-    rows = [(f"{side}_{f}_intermediate", f"{side}_{f}", ratio, offset) for f in FINGERS]
-    rows += [(f"{side}_{name}", f"{side}_thumb_pitch", r, 0.0) for name, r in THUMB_COUPLING]
+    rows = [Coupling(f"{side}_{f}_intermediate", f"{side}_{f}", ratio, offset) for f in FINGERS]
+    rows += [Coupling(f"{side}_{name}", f"{side}_thumb_pitch", r, 0.0) for name, r in THUMB_COUPLING]
     return tuple(rows)
 
 
-def _joint(name: str, axis: str, limits: tuple[float, float]) -> str:
-    return f'<joint name="{name}" axis="{axis}" range="{limits[0]} {limits[1]}" armature="0.002" damping="0.05"/>'
+_joint = partial(mjcf.joint, armature=0.002, damping=0.05)  # finger joints: light, lightly damped
 
 
 def _follower(ratio: float, offset: float, leader: tuple[float, float]) -> tuple[float, float]:
@@ -125,16 +127,13 @@ def home(side: str) -> dict[str, float]:
 
 def actuators_xml(side: str, kp: float = 60.0, force: float = 15.0) -> str:
     """Force-limited position servos for the 6 actuated joints: a closed set-point on an object squeezes it."""
-    return "".join(
-        f'<position name="{j}" joint="{j}" kp="{kp}" dampratio="1" forcerange="{-force} {force}" ctrlrange="-0.1 1.6"/>'
-        for j in joint_names(side)
-    )
+    return "".join(mjcf.position_servo(j, kp, (-0.1, 1.6), (-force, force)) for j in joint_names(side))
 
 
 def contact_exclude_xml(side: str, wrist_body: str) -> str:
     """Contact exclusions (inside ``<contact>``) between the thumb's links and the palm or the wrist body."""
     thumb = [f"{side}_thumb_base", f"{side}_thumb_proximal", *(f"{side}_{name}" for name, _ in THUMB_COUPLING)]
-    return "".join(f'<exclude body1="{a}" body2="{b}"/>' for a in (f"{side}_hand", wrist_body) for b in thumb)
+    return mjcf.excludes((a, b) for a in (f"{side}_hand", wrist_body) for b in thumb)
 
 
 def effector(side: str, arm_joints: tuple[str, ...], grasp_depth: float) -> EndEffector:

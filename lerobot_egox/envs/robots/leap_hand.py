@@ -8,6 +8,10 @@ Joint names follow the embodiment spec (``index_mcp``, ..., ``thumb_ipl``).
 
 from __future__ import annotations
 
+from functools import partial
+
+from lerobot_egox.envs import mjcf
+
 FINGERS = ("index", "middle", "ring")
 FINGER_Y = {"index": 0.04, "middle": 0.0, "ring": -0.04}
 SEGMENTS = (0.038, 0.036, 0.03)
@@ -23,8 +27,7 @@ THUMB_RANGES = {"cmc": (-0.349, 2.094), "axl": (-0.349, 2.094), "mcp": (-0.47, 2
 CONTACT = 'condim="4" friction="1.5 0.02 0.002" solref="0.01 1" priority="1"'
 
 
-def _joint(name: str, axis: str, limits: tuple[float, float]) -> str:
-    return f'<joint name="{name}" axis="{axis}" range="{limits[0]} {limits[1]}" armature="0.002" damping="0.05"/>'
+_joint = partial(mjcf.joint, armature=0.002, damping=0.05)  # finger joints: light, lightly damped
 
 
 def _digit(prefix: str, name: str, pos: str, quat: str, joints: list[tuple[str, str, tuple]], tip: str) -> str:
@@ -87,7 +90,4 @@ def posture(closed: bool) -> tuple[float, ...]:
 
 def actuators_xml(prefix: str = "", kp: float = 10.0, force: float = 8.0) -> str:
     """Position servos for the 16 hand joints."""
-    return "".join(
-        f'<position name="{j}" joint="{j}" kp="{kp}" dampratio="1" forcerange="{-force} {force}" ctrlrange="-2 2.5"/>'
-        for j in joint_names(prefix)
-    )
+    return "".join(mjcf.position_servo(j, kp, (-2, 2.5), (-force, force)) for j in joint_names(prefix))

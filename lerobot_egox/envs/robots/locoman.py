@@ -16,8 +16,10 @@ The main camera is on the trunk front, pitched down at the work area.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs import mjcf
 from lerobot_egox.envs.robot import TABLE_HEIGHT, EndEffector, RobotModel, camera_mount_xml, coupling_xml
 from lerobot_egox.envs.robots import parallel_gripper
 from lerobot_egox.envs.robots.parallel_gripper import GripperSize
@@ -67,8 +69,7 @@ def leg_joints(leg: str) -> tuple[str, str, str]:
     return f"{leg}_hip", f"{leg}_thigh", f"{leg}_calf"
 
 
-def _joint(name: str, axis: str, limits: tuple[float, float]) -> str:
-    return f'<joint name="{name}" axis="{axis}" range="{limits[0]} {limits[1]}" armature="0.02" damping="1"/>'
+_joint = partial(mjcf.joint, armature=0.02, damping=1)
 
 
 def manipulator_xml() -> str:
@@ -148,18 +149,13 @@ def build() -> RobotModel:
         grasp_depth=GRIPPER.pad_depth,
     )
     ranges = {f"{leg}_{part}": r for leg in LEGS for part, r in LEG_RANGES.items()} | MANIP_RANGES
-    servos = [f'<position name="{j}" joint="{j}" kp="20000" dampratio="1" ctrlrange="-1 1"/>' for j in TRUNK_JOINTS[:3]]
-    servos.append('<position name="trunk_yaw" joint="trunk_yaw" kp="20000" dampratio="1" ctrlrange="-1.6 1.6"/>')
-    servos += [
-        f'<position name="{j}" joint="{j}" kp="2000" dampratio="1" ctrlrange="{lo} {hi}"/>'
-        for j, (lo, hi) in ranges.items()
-    ]
+    servos = [mjcf.position_servo(j, 20000, (-1, 1)) for j in TRUNK_JOINTS[:3]]
+    servos.append(mjcf.position_servo("trunk_yaw", 20000, (-1.6, 1.6)))
+    servos += [mjcf.position_servo(j, 2000, limits) for j, limits in ranges.items()]
     servos.append(parallel_gripper.actuator_xml(PREFIX, GRIPPER, kp=GRIPPER_KP))
     home = {j: STAND[j.split("_")[1]] for j in standing} | ARM_HOME | {lead: opened[0]}
-    excludes = "".join(
-        f'<exclude body1="{body}" body2="world"/>' for leg in LEGS[1:] for body in (f"{leg}_thigh", f"{leg}_calf")
-    )
-    excludes += "".join(f'<exclude body1="trunk" body2="{leg}_hip"/>' for leg in LEGS)
+    excludes = mjcf.excludes((body, "world") for leg in LEGS[1:] for body in (f"{leg}_thigh", f"{leg}_calf"))
+    excludes += mjcf.excludes(("trunk", f"{leg}_hip") for leg in LEGS)
     excludes += parallel_gripper.contact_exclude_xml(PREFIX)
     return RobotModel(
         spec=get_embodiment("locoman"),

@@ -11,6 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from lerobot_egox.envs import mjcf
+from lerobot_egox.envs.robot import Coupling
+
 PAD = 'condim="4" friction="1.5 0.02 0.002" solref="0.01 1" priority="1"'
 
 
@@ -66,16 +69,13 @@ def actuator_xml(prefix: str = "", size: GripperSize = GripperSize(), kp: float 
     """A force-limited position servo on the opening joint: a closed set-point on an object squeezes it (with
     ``kp`` times the remaining opening, up to the force limit)."""
     lead, _ = joint_names(prefix)
-    return (
-        f'<position name="{lead}" joint="{lead}" kp="{kp}" dampratio="1" ctrlrange="0 {size.max_opening}" '
-        f'forcerange="{-size.force} {size.force}"/>'
-    )
+    return mjcf.position_servo(lead, kp, (0, size.max_opening), (-size.force, size.force))
 
 
-def coupling(prefix: str = "") -> tuple[tuple[str, str, float, float], ...]:
+def coupling(prefix: str = "") -> tuple[Coupling, ...]:
     """The :attr:`EndEffector.coupled` entry: finger b mirrors finger a."""
     lead, follow = joint_names(prefix)
-    return ((follow, lead, 1.0, 0.0),)
+    return (Coupling(follow, lead, 1.0, 0.0),)
 
 
 def postures(size: GripperSize = GripperSize()) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -85,4 +85,4 @@ def postures(size: GripperSize = GripperSize()) -> tuple[tuple[float, ...], tupl
 
 def contact_exclude_xml(prefix: str = "") -> str:
     """Contact exclusions (inside ``<contact>``): the two fingers touch each other when closed on nothing."""
-    return f'<exclude body1="{prefix}finger_a" body2="{prefix}finger_b"/>'
+    return mjcf.excludes([(f"{prefix}finger_a", f"{prefix}finger_b")])

@@ -19,6 +19,7 @@ carries the camera, moves only with the base: it is the body frame the body-pose
 from __future__ import annotations
 
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs import mjcf
 from lerobot_egox.envs.robot import EndEffector, RobotModel, coupling_xml
 from lerobot_egox.envs.robots import parallel_gripper as pg
 
@@ -57,8 +58,8 @@ def _arm_xml(side: str) -> str:
     s = SIDES[side]
     names = arm_joints(side)
     joints = [
-        f'<joint name="{n}" axis="{a}" range="{lo} {hi}" armature="0.05" damping="1"/>'
-        for n, a, (lo, hi) in zip(names, ARM_AXES, ARM_RANGES, strict=True)
+        mjcf.joint(n, a, limits, armature=0.05, damping=1)
+        for n, a, limits in zip(names, ARM_AXES, ARM_RANGES, strict=True)
     ]
 
     def link(fromto: str, radius: float) -> str:
@@ -85,8 +86,7 @@ def _arm_xml(side: str) -> str:
 
 
 def _torso_joint(name: str) -> str:
-    lo, hi = TORSO_RANGES[name]
-    return f'<joint name="{name}" axis="0 1 0" range="{lo} {hi}" armature="0.1" damping="5"/>'
+    return mjcf.joint(name, "0 1 0", TORSO_RANGES[name], armature=0.1, damping=5)
 
 
 def worldbody_xml() -> str:
@@ -115,20 +115,16 @@ def worldbody_xml() -> str:
     )
 
 
-def _servo(joint: str, kp: float, lo: float, hi: float) -> str:
-    return f'<position name="{joint}" joint="{joint}" kp="{kp}" dampratio="1" ctrlrange="{lo} {hi}"/>'
-
-
 def build() -> RobotModel:
     """The R1 Lite model: base, torso, camera, arms, grippers."""
     effectors = []
     home = {j: 0.0 for j in BASE_JOINTS} | dict(TORSO_HOME)
-    actuators = [_servo(j, 40000, -3.0, 3.0) for j in BASE_JOINTS]
-    actuators += [_servo(j, 20000, *TORSO_RANGES[j]) for j in TORSO_RANGES]
+    actuators = [mjcf.position_servo(j, 40000, (-3.0, 3.0)) for j in BASE_JOINTS]
+    actuators += [mjcf.position_servo(j, 20000, TORSO_RANGES[j]) for j in TORSO_RANGES]
     opened, closed = pg.postures(GRIPPER)
     for side, s in SIDES.items():
         names = arm_joints(side)
-        actuators += [_servo(j, 3000, lo, hi) for j, (lo, hi) in zip(names, ARM_RANGES, strict=True)]
+        actuators += [mjcf.position_servo(j, 3000, limits) for j, limits in zip(names, ARM_RANGES, strict=True)]
         actuators.append(pg.actuator_xml(f"{side}_", GRIPPER, kp=GRIPPER_KP))
         mirror = (s, 1, 1, 1, s, s)
         home |= {j: q * m for j, q, m in zip(names, ARM_HOME, mirror, strict=True)}

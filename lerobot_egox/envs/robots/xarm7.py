@@ -7,6 +7,7 @@ d7 0.097; every joint about its local z).
 from __future__ import annotations
 
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs import mjcf
 from lerobot_egox.envs.robot import TABLE_HEIGHT, EndEffector, RobotModel, camera_mount_xml
 from lerobot_egox.envs.robots import leap_hand
 
@@ -27,8 +28,7 @@ CAMERA_TARGET = (0.46, -0.02, TABLE_HEIGHT)
 
 
 def _joint(name: str) -> str:
-    lo, hi = RANGES[name]
-    return f'<joint name="{name}" axis="0 0 1" range="{lo} {hi}" armature="0.05"/>'
+    return mjcf.joint(name, "0 0 1", RANGES[name], armature=0.05)
 
 
 def _link(name: str, fromto: str, radius: float = 0.045) -> str:
@@ -55,10 +55,7 @@ def build() -> RobotModel:
         f'<body name="hand" pos="0 0 {0.03 + 2 * leap_hand.PALM_HALF[2]}" gravcomp="1">{leap_hand.hand_xml()}</body>'
         "</body></body></body></body></body></body></body></body>"
     )
-    actuators = "".join(
-        f'<position name="{j}" joint="{j}" kp="4000" dampratio="1" ctrlrange="{RANGES[j][0]} {RANGES[j][1]}"/>'
-        for j in RANGES
-    )
+    actuators = "".join(mjcf.position_servo(j, 4000, RANGES[j]) for j in RANGES)
     actuators += leap_hand.actuators_xml()
     hand_joints = leap_hand.joint_names()
     effector = EndEffector(
@@ -78,5 +75,5 @@ def build() -> RobotModel:
         actuators=actuators,
         end_effectors=(effector,),
         home=home,
-        extra='<contact><exclude body1="link_base" body2="link1"/></contact>',
+        extra=mjcf.contact([("link_base", "link1")]),
     )

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs import mjcf
 from lerobot_egox.envs.dish import DISH, DISH_WALL, dish_geoms
 from lerobot_egox.envs.robot import TABLE_HEIGHT, EndEffector, RobotModel, camera_mount_xml
 from lerobot_egox.envs.robots.xarm7 import CAMERA_POS, CAMERA_TARGET
@@ -40,8 +41,7 @@ TOOL_PITCH = -1.0  # ... pitched so that a level dish leaves the wrist joints mi
 
 
 def _joint(name: str) -> str:
-    lo, hi = RANGES[name]
-    return f'<joint name="{name}" axis="{AXES[name]}" range="{lo} {hi}" armature="0.05"/>'
+    return mjcf.joint(name, AXES[name], RANGES[name], armature=0.05)
 
 
 def _link(name: str, fromto: str, radius: float = 0.035) -> str:
@@ -84,10 +84,7 @@ def build() -> RobotModel:
         '<geom type="cylinder" size="0.03 0.01" quat="0.7071 0 0.7071 0" rgba="0.4 0.4 0.45 1" mass="0.1"/>'
         f"{tool_xml()}</body></body></body></body></body></body></body>"
     )
-    actuators = "".join(
-        f'<position name="{j}" joint="{j}" kp="5000" dampratio="1" ctrlrange="{RANGES[j][0]} {RANGES[j][1]}"/>'
-        for j in RANGES
-    )
+    actuators = "".join(mjcf.position_servo(j, 5000, RANGES[j]) for j in RANGES)
     effector = EndEffector(
         side="right",
         arm_joints=tuple(RANGES),
@@ -100,9 +97,6 @@ def build() -> RobotModel:
         actuators=actuators,
         end_effectors=(effector,),
         home=dict(HOME),
-        extra=(
-            '<contact><exclude body1="z1_base" body2="link1"/><exclude body1="link1" body2="link2"/>'
-            '<exclude body1="tool_scoop" body2="world"/></contact>'
-        ),
+        extra=mjcf.contact([("z1_base", "link1"), ("link1", "link2"), ("tool_scoop", "world")]),
         tool_body="tool_scoop",
     )
