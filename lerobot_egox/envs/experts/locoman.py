@@ -24,7 +24,6 @@ from lerobot_egox.envs.experts.scoop import (
     ScoopTuning,
     ToolScoopExpert,
 )
-from lerobot_egox.envs.experts.sort import SortExpert
 from lerobot_egox.envs.robot import TABLE_HEIGHT
 from lerobot_egox.envs.sort import CONTAINER_INNER, Block
 
@@ -149,11 +148,14 @@ class Walker(Expert):
         return out
 
 
-class LocoManSortExpert(Walker, SortExpert):
-    """Sort: walk behind the block, pick it top-down, walk behind its container, lean forward and release."""
+class LocoManSortExpert(Walker):
+    """Sort: walk behind the block, pick it top-down, walk behind its container, lean forward and release (blocks
+    in random order, as :class:`SortExpert`; the nearest across first)."""
 
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
         super().__init__(env, rng, side)
+        self._todo = list(rng.permutation(len(env.task_obj.blocks)))
+        self._holding: Block | None = None
         self._tries: dict[int, int] = {}
 
     def _lifted(self, block: Block) -> bool:

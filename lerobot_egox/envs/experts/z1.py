@@ -9,6 +9,7 @@ drops out over the front lip into the container; lift the dish clear and turn it
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,6 +26,7 @@ if TYPE_CHECKING:
 
 DISH_HALF_LENGTH, DISH_HALF_WIDTH, _ = scoop.DISH
 CONTAINER_HALF = sort.CONTAINER_INNER + 0.006  # outer half width of a container (6 mm walls)
+SETTLED_SPEED = 0.02  # m/s: a dumped cube moving slower than this has settled
 
 
 def wrap(angle: float) -> float:
@@ -57,8 +59,7 @@ class ToolSortExpert(Expert):
     def __init__(self, env: EgoXEnv, rng: np.random.Generator, side: str | None = None) -> None:
         super().__init__(env, rng, side)
         self._tries = {i: self.TRIES for i in range(len(env.task_obj.blocks))}
-        self._phase = "pick"
-        self._block: int | None = None
+        self._script = self.script()
 
     # ---- the world, from object states ------------------------------------------------------------------
     def _container(self, block: sort.Block) -> np.ndarray:
@@ -154,32 +155,29 @@ class ToolSortExpert(Expert):
             for body in task.containers.values()
         )
 
-    # ---- phases -----------------------------------------------------------------------------------------
+    # ---- the script ---------------------------------------------------------------------------------------
     def plan(self) -> bool:
+        return next(self._script, False)
+
+    def script(self) -> Iterator[bool]:
+        """Per cube (:meth:`_choose`): scoop it; if it rides on the dish, dump it and wait for it to settle; a cube
+        no longer on the table is not tried again. Each ``yield`` ends one plan."""
         task = self.env.task_obj
-        if self._phase == "carry":
-            block = task.blocks[self._block]
-            if self._on_dish(block):
-                self._dump(block)
-                self._phase = "check"
-                return True
-            self._phase = "pick"
-        if self._phase == "check":
-            block = task.blocks[self._block]
-            if np.linalg.norm(self.env.data.body(block.body).cvel[3:]) > 0.02:
+        while (choice := self._choose()) is not None:
+            index, heading = choice
+            self._tries[index] -= 1
+            block = task.blocks[index]
+            self._scoop(block, heading)
+            yield True
+            if not self._on_dish(block):
+                continue
+            self._dump(block)
+            yield True
+            while np.linalg.norm(self.env.data.body(block.body).cvel[3:]) > SETTLED_SPEED:
                 self.grip(0.0, steps=2)  # wait for the cube to settle
-                return True
+                yield True
             if not self._on_table(block):
-                self._tries[self._block] = 0  # in (or on) its container: not to be scooped from there
-            self._phase = "pick"
-        choice = self._choose()
-        if choice is None:
-            return False
-        self._block, heading = choice
-        self._tries[self._block] -= 1
-        self._scoop(task.blocks[self._block], heading)
-        self._phase = "carry"
-        return True
+                self._tries[index] = 0  # in (or on) its container: not to be scooped from there
 
     def _scoop(self, block: sort.Block, heading: float) -> None:
         """Come down behind the cube, slide the dish under it along ``heading``, lift it tipped back."""
