@@ -61,3 +61,18 @@ def test_describe_is_json_friendly():
         description = json.loads(json.dumps(spec.describe()))
         assert description["id"] == spec.id
         assert sum(description["state_slots"].values()) == int(np.sum(spec.state_mask))
+
+
+def test_add_embodiment_takes_the_next_free_id_and_refuses_taken_ones(monkeypatch):
+    from lerobot_egox import embodiments
+
+    monkeypatch.setattr(embodiments, "EMBODIMENTS", dict(EMBODIMENTS))
+    monkeypatch.setattr(embodiments, "_BY_ID", dict(embodiments._BY_ID))
+    assert embodiments.next_free_id() == 6
+    with pytest.raises(ValueError, match="id 3 is taken by 'xarm7'; the next free id is 6"):
+        embodiments.add_embodiment(EmbodimentSpec("arm", 3, "right", keypoint_names=()))
+    with pytest.raises(ValueError, match="name 'z1' is taken"):
+        embodiments.add_embodiment(EmbodimentSpec("z1", 6, "right", keypoint_names=()))
+    spec = EmbodimentSpec("arm", 6, "right", keypoint_names=())
+    embodiments.add_embodiment(spec)
+    assert embodiments.get_embodiment("arm") is spec and embodiments.embodiment_by_id(6) is spec
