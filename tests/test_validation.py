@@ -398,7 +398,7 @@ def test_malformed_datasets_are_refused_naming_file_and_field(two_embodiment_dat
         expected = CORRUPTIONS[corruption](root, data.draw)
         out = io.StringIO()
         with redirect_stdout(out):
-            code = validate_main(["--root", str(root), "--max-report", "0"])
+            code = validate_main(["--root", str(root), "--max_report", "0"])
     printed = out.getvalue()
     assert code == 1, printed
     for violation in expected:

@@ -115,7 +115,7 @@ def run_stages(
         elapsed = time.monotonic() - start
         if budget_s is not None and index > 0 and elapsed + stage.estimate_s > budget_s:
             bar.write(
-                f"stopping within --max-hours {max_hours}: {len(todo) - index} stages left "
+                f"stopping within --max_hours {max_hours}: {len(todo) - index} stages left "
                 f"(about {format_duration(sum(s.estimate_s for s in todo[index:]))}); run the same command again"
             )
             break

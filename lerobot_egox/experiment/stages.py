@@ -102,15 +102,15 @@ def build_stages(plan: Plan) -> list[Stage]:
                 f"--episodes={demos}",
                 f"--root={output}",
                 f"--seed={COLLECT_SEED}",
-                f"--max-attempts={COLLECT_ATTEMPTS_PER_DEMO * demos}",
-                "--image-size",
+                f"--max_attempts={COLLECT_ATTEMPTS_PER_DEMO * demos}",
+                "--image_size",
                 str(plan.image_size[0]),
                 str(plan.image_size[1]),
             ]
             if plan.collect_max_steps:
-                args.append(f"--max-steps={plan.collect_max_steps}")
+                args.append(f"--max_steps={plan.collect_max_steps}")
             if plan.keep_failed:
-                args.append("--keep-failed")
+                args.append("--keep_failed")
             return args
 
         estimate = plan.collect_estimate_s(embodiment, task, demos)

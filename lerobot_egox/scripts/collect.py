@@ -1,7 +1,7 @@
 """``egox-collect``: record scripted-expert episodes in the MuJoCo world as an EgoX dataset.
 
 Example: ``egox-collect --embodiment=xarm7 --task=sort --variant=id --episodes=10 --root=data/xarm7_sort``.
-Only successful episodes are kept unless ``--keep-failed``; the dataset is written through
+Only successful episodes are kept unless ``--keep_failed``; the dataset is written through
 :class:`lerobot_egox.dataset_writer.EgoXDatasetWriter` (atomic: a failed run leaves nothing under ``--root``).
 """
 
@@ -15,6 +15,8 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot_egox import layout
+from lerobot_egox.library_output import quiet_library_output
+from lerobot_egox.scripts.flags import add_flag
 
 
 def slot_values(vector: layout.Vector, values: np.ndarray, sizes: dict[str, int]) -> dict[str, np.ndarray]:
@@ -62,7 +64,7 @@ def collect(
             if counts["attempts"] >= max_attempts:
                 raise RuntimeError(
                     f"only {counts['kept']} of {episodes} episodes kept after {max_attempts} attempts "
-                    f"({embodiment}/{task}/{variant}); pass --keep-failed or more --max-attempts"
+                    f"({embodiment}/{task}/{variant}); pass --keep_failed or more --max_attempts"
                 )
             episode_seed = seed + counts["attempts"]
             counts["attempts"] += 1
@@ -106,13 +108,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variant", default="id", choices=VARIANTS)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--root", required=True, help="dataset directory to create (must not exist)")
-    parser.add_argument("--repo-id", default=None)
+    add_flag(parser, "--repo_id", deprecated="--repo-id", help="dataset repo id (default local/<root name>)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode; later ones count up")
-    parser.add_argument("--image-size", type=int, nargs=2, default=list(layout.DEFAULT_IMAGE_SIZE), metavar=("H", "W"))
-    parser.add_argument("--keep-failed", action="store_true", help="also keep episodes the expert did not solve")
-    parser.add_argument("--max-attempts", type=int, default=None, help="default: 3 x --episodes")
-    parser.add_argument("--max-steps", type=int, default=None, help="default: the task's episode length")
+    add_flag(
+        parser,
+        "--image_size",
+        deprecated="--image-size",
+        type=int,
+        nargs=2,
+        default=list(layout.DEFAULT_IMAGE_SIZE),
+        metavar=("H", "W"),
+        help="rendered image size in pixels",
+    )
+    add_flag(
+        parser,
+        "--keep_failed",
+        deprecated="--keep-failed",
+        action="store_true",
+        help="also keep episodes the expert did not solve",
+    )
+    add_flag(parser, "--max_attempts", deprecated="--max-attempts", type=int, help="default: 3 x --episodes")
+    add_flag(parser, "--max_steps", deprecated="--max-steps", type=int, help="default: the task's episode length")
     args = parser.parse_args(argv)
+    quiet_library_output()
     counts = collect(
         args.root,
         args.embodiment,

@@ -30,6 +30,7 @@ from lerobot_egox.experiment.plans import (
 from lerobot_egox.experiment.results import collect_rows, write_results
 from lerobot_egox.experiment.runner import DONE, describe, run_stages, stage_status
 from lerobot_egox.experiment.stages import Stage, build_stages
+from lerobot_egox.scripts.flags import add_flag
 
 
 def seeds_record(plan: Plan) -> dict:
@@ -79,9 +80,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--plan", required=True, choices=sorted(PLANS))
     parser.add_argument("--out", required=True, type=Path, help="run folder: every stage and result goes here")
     parser.add_argument("--targets", default=None, help="E:T,... instead of the plan's targets (xarm7:scoop,z1:sort)")
-    parser.add_argument("--dry-run", action="store_true", help="print the stages and the estimated time, run nothing")
-    parser.add_argument("--max-hours", type=float, default=None, help="start no stage that would end past this budget")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_flag(
+        parser,
+        "--dry_run",
+        deprecated="--dry-run",
+        action="store_true",
+        help="print the stages and the estimated time, run nothing",
+    )
+    add_flag(
+        parser,
+        "--max_hours",
+        deprecated="--max-hours",
+        type=float,
+        default=None,
+        help="start no stage that would end past this budget",
+    )
+    add_flag(parser, "--no_progress", deprecated="--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
 
     plan = PLANS[args.plan]

@@ -10,6 +10,7 @@ import argparse
 import sys
 
 from lerobot_egox.errors import EgoXDataError
+from lerobot_egox.library_output import quiet_library_output
 from lerobot_egox.merging import merge_datasets
 
 EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C
@@ -21,6 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="root of the merged dataset (must not exist)")
     parser.add_argument("--repo_id", default=None, help="repo id of the merged dataset (default local/<out name>)")
     args = parser.parse_args(argv)
+    quiet_library_output()
     try:
         out = merge_datasets(args.roots, args.out, args.repo_id)
     except (EgoXDataError, OSError) as err:

@@ -7,13 +7,21 @@ import argparse
 import sys
 from collections import Counter
 
+from lerobot_egox.scripts.flags import add_flag
 from lerobot_egox.validation import describe_error, validate_dataset
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="egox-validate", description=__doc__)
     parser.add_argument("--root", required=True, help="dataset root (the folder holding meta/, data/, videos/)")
-    parser.add_argument("--max-report", type=int, default=200, help="violations to print (0 = all); all are counted")
+    add_flag(
+        parser,
+        "--max_report",
+        deprecated="--max-report",
+        type=int,
+        default=200,
+        help="violations to print (0 = all); all are counted",
+    )
     args = parser.parse_args(argv)
     try:
         violations = validate_dataset(args.root)
@@ -24,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     for violation in violations[:limit]:
         print(violation)
     if len(violations) > limit:
-        print(f"... and {len(violations) - limit} more (--max-report 0 prints all)")
+        print(f"... and {len(violations) - limit} more (--max_report 0 prints all)")
     if violations:
         kinds = Counter(v.field.split("[")[0] + ": " + v.message.split(" (")[0] for v in violations)
         print(f"\n{len(violations)} violations in {args.root}:")

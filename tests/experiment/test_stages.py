@@ -67,7 +67,7 @@ def test_evaluation_seeds_are_disjoint_from_collection_seeds(plan_name):
     for stage in build_stages(PLANS[plan_name]):
         args = dict(a.lstrip("-").split("=", 1) for a in stage.command[1:] if a.startswith("--") and "=" in a)
         if stage.kind == "collect":
-            assert int(args["seed"]) + int(args["max-attempts"]) <= EVAL_SEED
+            assert int(args["seed"]) + int(args["max_attempts"]) <= EVAL_SEED
         if stage.kind == "eval":
             assert int(args["seed"]) == EVAL_SEED
 

@@ -1,18 +1,44 @@
+import re
+import subprocess
+import sys
+
 import pytest
 
+from lerobot_egox import layout
 from lerobot_egox.scripts.collect import collect, main
+from lerobot_egox.scripts.flags import deprecation_note
 from lerobot_egox.validation import validate_dataset
 
 
-def test_collect_writes_a_valid_egox_dataset(tmp_path):
+def test_collect_writes_a_valid_egox_dataset_behind_one_progress_bar(tmp_path):
+    """The console output of a run: one bar (no ``Map:`` bars from ``datasets``, no FFmpeg notices) and a summary."""
     root = tmp_path / "xarm7_sort"
-    rc = main(["--embodiment=xarm7", "--task=sort", "--episodes=2", f"--root={root}", "--max-steps=6", "--keep-failed"])
-    assert rc == 0
+    command = [sys.executable, "-m", "lerobot_egox.scripts.collect", "--embodiment=xarm7", "--task=sort"]
+    command += ["--episodes=2", f"--root={root}", "--max_steps=6", "--keep_failed"]
+    run = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.splitlines() == [f"{root}: kept 2 episodes (12 frames); expert success 0/2"]
+    lines = [line.strip() for line in re.split(r"[\r\n]", run.stderr) if line.strip()]
+    assert lines and all(line.startswith("xarm7/sort/id:") for line in lines), run.stderr
+    assert lines[-1].startswith("xarm7/sort/id: 100%")
     assert validate_dataset(root) == []
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("local/xarm7_sort", root=root)
     assert ds.num_episodes == 2 and ds.num_frames == 12
+
+
+def test_dashed_flags_still_work_with_a_deprecation_note(tmp_path, capsys):
+    root = tmp_path / "dashed"
+    argv = ["--embodiment=xarm7", "--task=sort", "--episodes=1", f"--root={root}", "--image-size", "32", "32"]
+    assert main([*argv, "--max-steps=3", "--keep-failed", "--max-attempts=1", "--repo-id=someone/dashed"]) == 0
+    err = capsys.readouterr().err
+    for old in ("--image-size", "--max-steps", "--keep-failed", "--max-attempts", "--repo-id"):
+        assert deprecation_note("egox-collect", old, old.replace("-", "_").replace("__", "--", 1)) in err
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("someone/dashed", root=root)
+    assert ds.num_frames == 3 and list(ds.meta.features[layout.IMAGE_KEY]["shape"][:2]) == [32, 32]
 
 
 def test_only_successful_episodes_are_kept_by_default(tmp_path):

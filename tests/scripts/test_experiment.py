@@ -19,7 +19,7 @@ STOCK_TOOLS = {"egox-collect", "egox-merge", "lerobot-train", "lerobot-eval"}
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("experiment") / "smoke"
-    assert main(["--plan", "smoke", "--out", str(root), "--no-progress"]) == 0
+    assert main(["--plan", "smoke", "--out", str(root), "--no_progress"]) == 0
     return root
 
 
@@ -64,12 +64,12 @@ def test_a_second_run_skips_every_done_stage(smoke_run):
 
 
 def test_dry_run_lists_stages_with_status_and_estimate_and_runs_nothing(smoke_run, tmp_path, capsys):
-    assert main(["--plan", "smoke", "--out", str(smoke_run), "--dry-run"]) == 0
+    assert main(["--plan", "smoke", "--out", str(smoke_run), "--dry_run"]) == 0
     done = capsys.readouterr().out
     n = len(build_stages(PLANS["smoke"]))
     assert f"{n} stages, {n} done; estimated time for the rest on this machine: 0m00s" in done
     fresh = tmp_path / "fresh"
-    assert main(["--plan", "smoke", "--out", str(fresh), "--dry-run", "--targets", "xarm7:sort"]) == 0
+    assert main(["--plan", "smoke", "--out", str(fresh), "--dry_run", "--targets", "xarm7:sort"]) == 0
     out = capsys.readouterr().out
     assert "0 done" in out and "collect/xarm7_sort_1" in out and "$ lerobot-eval" in out
     assert "mxt_pretrained" not in out  # Sort is not in Fig. 4
