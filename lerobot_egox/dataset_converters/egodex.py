@@ -10,6 +10,7 @@ default; the conversion refuses a file whose confident wrists fall behind the ca
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
@@ -17,7 +18,12 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_egox import layout
-from lerobot_egox.dataset_converters.hand_tracking import HandTrackingEpisode, human_frames
+from lerobot_egox.dataset_converters.hand_tracking import (
+    CAMERA_FORWARD,
+    HandTrackingEpisode,
+    add_confidence_threshold,
+    human_frames,
+)
 from lerobot_egox.dataset_converters.run import SourceEpisode
 from lerobot_egox.dataset_converters.source_checks import (
     check_array,
@@ -25,6 +31,7 @@ from lerobot_egox.dataset_converters.source_checks import (
     check_regular_file,
     check_unit_interval,
 )
+from lerobot_egox.dataset_converters.sources import ConverterSource, SourceRead, register_source
 from lerobot_egox.errors import EgoXDataError
 
 EGODEX_FPS = 30.0
@@ -147,3 +154,22 @@ def source_episodes(
 
 def _frames(path: Path, image_size: tuple[int, int], threshold: float, camera_convention: str) -> Iterator[dict]:
     return human_frames(load_egodex(path, camera_convention), image_size, threshold)
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_confidence_threshold(parser)
+    parser.add_argument(
+        "--camera_convention",
+        choices=sorted(CAMERA_FORWARD),
+        default="opencv",
+        help="camera frame of the recordings: opencv (x right, y down, z forward) or opengl (y up, looking along -z)",
+    )
+
+
+def _read(args: argparse.Namespace, image_size: tuple[int, int]) -> SourceRead:
+    episodes = source_episodes(args.src, image_size, args.confidence_threshold, args.camera_convention)
+    settings = {"confidence_threshold": args.confidence_threshold, "camera_convention": args.camera_convention}
+    return SourceRead(episodes, settings)
+
+
+register_source(ConverterSource(name="egodex", help="EgoDex HDF5 + MP4 tree", add_arguments=_add_arguments, read=_read))

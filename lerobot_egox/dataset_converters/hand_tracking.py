@@ -27,6 +27,7 @@ A side whose three keys are all absent is treated as never tracked.
 
 from __future__ import annotations
 
+import argparse
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -48,6 +49,7 @@ from lerobot_egox.dataset_converters.source_checks import (
     check_rigid,
     check_unit_interval,
 )
+from lerobot_egox.dataset_converters.sources import ConverterSource, SourceRead, register_source
 from lerobot_egox.dataset_converters.video import VIDEO_FIELD, iter_frames, video_info
 from lerobot_egox.errors import EgoXDataError
 
@@ -66,6 +68,7 @@ CAMERA_FORWARD = {"opencv": np.array([0.0, 0.0, 1.0]), "opengl": np.array([0.0, 
 # Axis flips from a convention's camera frame to the OpenCV camera frame (used for projection).
 _TO_OPENCV = {"opencv": np.array([1.0, 1.0, 1.0]), "opengl": np.array([1.0, -1.0, -1.0])}
 MIN_FRONT_FRACTION = 0.5
+DEFAULT_CONFIDENCE_THRESHOLD = 0.5
 
 
 @dataclass
@@ -337,3 +340,35 @@ def source_episodes(src: str | Path, image_size: tuple[int, int], confidence_thr
 
 def _frames(path: Path, image_size: tuple[int, int], threshold: float) -> Iterator[dict]:
     return human_frames(load_hand_tracking(path), image_size, threshold)
+
+
+def _confidence_threshold(text: str) -> float:
+    try:
+        return check_confidence_threshold(float(text))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{err} ({text!r})") from None
+
+
+def add_confidence_threshold(parser: argparse.ArgumentParser) -> None:
+    """The ``--confidence_threshold`` flag of every human source."""
+    parser.add_argument(
+        "--confidence_threshold",
+        type=_confidence_threshold,
+        default=DEFAULT_CONFIDENCE_THRESHOLD,
+        help="tracking confidence in [0, 1] below which data is masked",
+    )
+
+
+def _read(args: argparse.Namespace, image_size: tuple[int, int]) -> SourceRead:
+    episodes = source_episodes(args.src, image_size, args.confidence_threshold)
+    return SourceRead(episodes, {"confidence_threshold": args.confidence_threshold})
+
+
+register_source(
+    ConverterSource(
+        name="hand_tracking",
+        help="generic hand-tracking npz/HDF5 + MP4 episodes",
+        add_arguments=add_confidence_threshold,
+        read=_read,
+    )
+)

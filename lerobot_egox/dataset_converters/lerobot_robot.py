@@ -37,6 +37,7 @@ are the next EgoX frame's state, and the last frame's action is masked.
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
 from collections.abc import Callable, Iterator
@@ -57,6 +58,7 @@ from lerobot_egox.dataset_converters.source_checks import (
     check_output_values,
     check_regular_file,
 )
+from lerobot_egox.dataset_converters.sources import ConverterSource, SourceRead, register_source
 from lerobot_egox.embodiments import EmbodimentSpec, get_embodiment
 from lerobot_egox.errors import EgoXDataError
 
@@ -657,3 +659,31 @@ def source_episodes(
         for ep in range(source.meta.total_episodes)
     ]
     return episodes, settings
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--embodiment", required=True, help="EgoX embodiment name of the robot")
+    parser.add_argument("--mapping", type=Path, required=True, help="JSON mapping of columns, model and sites")
+    parser.add_argument("--src_repo_id", default=None, help="repo id of the source dataset (default local/<src name>)")
+
+
+def _read(args: argparse.Namespace, image_size: tuple[int, int]) -> SourceRead:
+    episodes, settings = source_episodes(
+        args.src, args.embodiment, args.mapping, image_size, src_repo_id=args.src_repo_id, work=args.root
+    )
+    return SourceRead(episodes, settings)
+
+
+def _remove_v30_copy(args: argparse.Namespace) -> None:
+    remove_v30_copies(args.root.absolute())
+
+
+register_source(
+    ConverterSource(
+        name="lerobot",
+        help="a local LeRobotDataset (v3.0 or v2.1)",
+        add_arguments=_add_arguments,
+        read=_read,
+        cleanup=_remove_v30_copy,
+    )
+)

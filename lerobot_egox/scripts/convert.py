@@ -4,7 +4,8 @@
     egox-convert hand_tracking --src FILE_OR_DIR --root OUT
     egox-convert lerobot --src LEROBOT_ROOT --embodiment xarm7 --mapping mapping.json --root OUT
 
-Common flags: ``--image_size H W``, ``--skip_bad``, ``--resume``, ``--overwrite``, ``--shard_episodes N``,
+One subcommand per source registered in :mod:`lerobot_egox.dataset_converters.sources`, with that source's own
+flags. Common flags: ``--image_size H W``, ``--skip_bad``, ``--resume``, ``--overwrite``, ``--shard_episodes N``,
 ``--push_to_hub [--private]``, ``--no_progress``. See docs/converters.md.
 """
 
@@ -17,16 +18,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 from lerobot_egox import layout
-from lerobot_egox.dataset_converters.run import DEFAULT_SHARD_EPISODES, SourceEpisode, convert, output_location
-from lerobot_egox.dataset_converters.source_checks import check_confidence_threshold
+from lerobot_egox.dataset_converters.run import DEFAULT_SHARD_EPISODES, convert, output_location
+from lerobot_egox.dataset_converters.sources import converter_sources
 from lerobot_egox.errors import EgoXDataError
-
-
-def _threshold(text: str) -> float:
-    try:
-        return check_confidence_threshold(float(text))
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"{err} ({text!r})") from None
+from lerobot_egox.library_output import quiet_library_output
 
 
 def _at_least(minimum: int) -> Callable[[str], int]:
@@ -67,44 +62,10 @@ def _parser() -> argparse.ArgumentParser:
     common.add_argument("--push_to_hub", action="store_true", help="publish with LeRobotDataset.push_to_hub")
     common.add_argument("--private", action="store_true", help="create a private hub repo")
     common.add_argument("--no_progress", action="store_true", help="no progress bar")
-    human = argparse.ArgumentParser(add_help=False)
-    human.add_argument(
-        "--confidence_threshold",
-        type=_threshold,
-        default=0.5,
-        help="tracking confidence in [0, 1] below which data is masked",
-    )
     sub = parser.add_subparsers(dest="converter", required=True)
-    egodex = sub.add_parser("egodex", parents=[common, human], help="EgoDex HDF5 + MP4 tree")
-    egodex.add_argument("--camera_convention", choices=("opencv", "opengl"), default="opencv")
-    sub.add_parser("hand_tracking", parents=[common, human], help="generic hand-tracking npz/HDF5 + MP4 episodes")
-    robot = sub.add_parser("lerobot", parents=[common], help="a local LeRobotDataset (v3.0 or v2.1)")
-    robot.add_argument("--embodiment", required=True, help="EgoX embodiment name of the robot")
-    robot.add_argument("--mapping", type=Path, required=True, help="JSON mapping of columns, model and sites")
-    robot.add_argument("--src_repo_id", default=None, help="repo id of the source dataset (default local/<src name>)")
+    for name, source in converter_sources().items():
+        source.add_arguments(sub.add_parser(name, parents=[common], help=source.help))
     return parser
-
-
-def _episodes(args: argparse.Namespace, image_size: tuple[int, int]) -> tuple[list[SourceEpisode], str, dict]:
-    """The source episodes, the source description and the settings recorded in ``meta/egox.json``."""
-    if args.converter == "egodex":
-        from lerobot_egox.dataset_converters import egodex
-
-        settings = {"confidence_threshold": args.confidence_threshold, "camera_convention": args.camera_convention}
-        episodes = egodex.source_episodes(args.src, image_size, args.confidence_threshold, args.camera_convention)
-        return episodes, f"egodex:{args.src.absolute()}", settings
-    if args.converter == "hand_tracking":
-        from lerobot_egox.dataset_converters import hand_tracking
-
-        settings = {"confidence_threshold": args.confidence_threshold}
-        episodes = hand_tracking.source_episodes(args.src, image_size, args.confidence_threshold)
-        return episodes, f"hand_tracking:{args.src.absolute()}", settings
-    from lerobot_egox.dataset_converters import lerobot_robot
-
-    episodes, settings = lerobot_robot.source_episodes(
-        args.src, args.embodiment, args.mapping, image_size, src_repo_id=args.src_repo_id, work=args.root
-    )
-    return episodes, f"lerobot:{args.src.absolute()}", settings
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,18 +75,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.push_to_hub and not args.repo_id:
         parser.error("--push_to_hub needs --repo_id USER/NAME")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    quiet_library_output()
     image_size = (args.image_size[0], args.image_size[1])
+    source = converter_sources()[args.converter]
     try:
         with output_location(args.root, args.overwrite):
             try:
-                episodes, source, settings = _episodes(args, image_size)
-                if not episodes:
+                read = source.read(args, image_size)
+                if not read.episodes:
                     raise EgoXDataError("no source episodes found", file=str(args.src))
                 summary = convert(
-                    episodes,
+                    read.episodes,
                     args.root,
-                    source=source,
-                    settings=settings,
+                    source=f"{source.name}:{args.src.absolute()}",
+                    settings=read.settings,
                     repo_id=args.repo_id,
                     image_size=image_size,
                     skip_bad=args.skip_bad,
@@ -135,10 +98,8 @@ def main(argv: list[str] | None = None) -> int:
                     progress=not args.no_progress,
                 )
             finally:
-                if args.converter == "lerobot":
-                    from lerobot_egox.dataset_converters.lerobot_robot import remove_v30_copies
-
-                    remove_v30_copies(args.root.absolute())
+                if source.cleanup is not None:
+                    source.cleanup(args)
     except (EgoXDataError, OSError, ValueError) as err:
         print(f"egox-convert: error: {err}", file=sys.stderr)
         return 1
