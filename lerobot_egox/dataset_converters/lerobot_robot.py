@@ -1,33 +1,8 @@
 """A local LeRobotDataset (v3.0; v2.1 through LeRobot's own conversion) of one robot -> EgoX episodes.
 
-The source's ``observation.state`` / ``action`` are in joint space (or carry end-effector poses directly). A JSON
-mapping file says which columns are what and how to get end-effector poses (all keys but ``camera`` optional)::
-
-    {
-      "camera": "observation.images.front",        # the main camera feature (video or image)
-      "model": "arm.xml",                           # MJCF or URDF relative to the mapping file, or egox:<name>
-      "fu_frame": "camera:head",                    # the frame F_u is attached to ("camera:", "site:", "body:")
-      "fu_forward": [1, 0, 0],                      # its viewing axis (default [0, 0, -1] for cameras, else x)
-      "robot_joints": {"columns": ["j1", "j2"], "model_joints": ["j1", "j2"]},
-      "ee_joints": {"columns": ["grip"], "model_joints": [["finger_a", "finger_b"]], "scale": [0.05]},
-      "body_joints": {"columns": ["base_x", "base_y", "base_yaw"], "model_joints": ["x", "y", "yaw"]},
-      "ee": {"right": {"frame": "site:ee", "keypoints": ["site:tip_a", "site:tip_b"]}},
-      "action_source": "action",                    # or "next_state"
-      "state_key": "observation.state", "action_key": "action", "task": null
-    }
-
-``columns`` are names from the feature's ``names`` (a list, a nested list or ``{"motors": [...]}``) or integer
-indices, in the order of the embodiment's registry joint names, or ``null`` for a joint the source lacks (stored
-masked, its model joints held at its ``offset``); ``action_columns`` (default: the same names or indices in
-``action``; ``null``: not commanded, the state value is used) picks the commanded values. Values are stored and
-fed to the model as ``value * scale + offset`` (defaults 1 and 0); a column can drive several model joints (mimic
-fingers) or none (``[]``); a
-mimic joint with its own law is ``{"joint": name, "ratio": r, "offset": o}`` (model value ``o + r * value``).
-``body_joints`` (any number of columns, same form) drive model joints that are not EgoX joints, such as a mobile
-base's or a trunk's odometry modelled as joints: they only move the forward kinematics (F_u, so the body pose,
-and the EE poses), and are not stored.
-An ``ee`` side given as ``{"state_columns": [...], "action_columns": [...], "format": "pose9" | "xyz_quat"}``
-(quaternion w, x, y, z) is taken directly, already in F_u.
+The source's ``observation.state`` / ``action`` are in joint space (or carry end-effector poses directly); a JSON
+mapping file (:mod:`lerobot_egox.dataset_converters.robot_mapping`) says which columns are what and how to get
+end-effector poses.
 
 F_u is the gravity-aligned frame at ``fu_frame`` (world z up); EE poses are in the current F_u, keypoints in the
 EE frame, the body pose is F_u relative to F_u at the episode's first frame. With ``action_source: "action"``
@@ -41,316 +16,30 @@ import argparse
 import json
 import shutil
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from lerobot_egox import geometry, layout
-from lerobot_egox.dataset_converters.kinematics import EGOX_MODEL_PREFIX, ForwardKinematics
+from lerobot_egox.dataset_converters.kinematics import ForwardKinematics
 from lerobot_egox.dataset_converters.lerobot_source import INFO_FILE, LeRobotSource
 from lerobot_egox.dataset_converters.resampling import resample_indices
+from lerobot_egox.dataset_converters.robot_mapping import BODY_JOINTS, ColumnEndEffector, FrameEndEffector, RobotMapping
 from lerobot_egox.dataset_converters.run import SourceEpisode
 from lerobot_egox.dataset_converters.source_checks import (
     check_fps,
-    check_number,
     check_output_values,
     check_regular_file,
 )
 from lerobot_egox.dataset_converters.sources import ConverterSource, SourceRead, register_source
-from lerobot_egox.embodiments import EmbodimentSpec, get_embodiment
+from lerobot_egox.embodiments import EmbodimentSpec
 from lerobot_egox.errors import EgoXDataError
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
-BODY_JOINTS = "body_joints"  # the mapping group of model joints that only move the kinematics
-POSE_FORMATS = {"pose9": 9, "xyz_quat": 7}
-ABSENT = -1  # the column index of a joint the source lacks (``null`` in ``columns``)
 CAMERA_FORWARD = np.array([0.0, 0.0, -1.0])  # MuJoCo cameras look along their -z axis
 FRAME_FORWARD = np.array([1.0, 0.0, 0.0])  # sites and bodies: x forward
-_MIMIC_KEYS = {"joint", "ratio", "offset"}
-_MAPPING_KEYS = {
-    "camera",
-    "model",
-    "fu_frame",
-    "fu_forward",
-    "robot_joints",
-    "ee_joints",
-    "body_joints",
-    "ee",
-    "action_source",
-    "state_key",
-    "action_key",
-    "task",
-}
-
-
-def _flat_names(feature: dict) -> list[str]:
-    """A feature's per-dimension names: a list, a nested list (``[[...]]``) or ``{"motors": [...]}``."""
-    names = feature.get("names") or []
-    while isinstance(names, dict) or (isinstance(names, list) and len(names) == 1 and isinstance(names[0], list)):
-        names = next(iter(names.values()), []) if isinstance(names, dict) else names[0]
-    return [str(n) for n in names] if isinstance(names, list) else []
-
-
-def _resolve(columns: object, feature: str, features: dict, where: str, file: str) -> np.ndarray:
-    """Column indices of ``columns`` (names from the feature's ``names`` or integer indices) in ``feature``;
-    ``null`` (absent from the source) resolves to :data:`ABSENT`."""
-    if not isinstance(columns, list):
-        raise EgoXDataError(f"must be a list of column names or indices, got {columns!r}", file=file, field=where)
-    names, size = _flat_names(features[feature]), int(features[feature]["shape"][0])
-    out = []
-    for position, column in enumerate(columns):
-        if column is None:
-            out.append(ABSENT)
-        elif isinstance(column, str):
-            if column not in names:
-                raise EgoXDataError(
-                    f"no column named {column!r} in {feature}; its names are {names}", file=file, field=where
-                )
-            out.append(names.index(column))
-        elif isinstance(column, int) and not isinstance(column, bool) and 0 <= column < size:
-            out.append(column)
-        else:
-            raise EgoXDataError(
-                f"entry {position} ({json.dumps(column)}) is not a column name, an index below {size} or null",
-                file=file,
-                field=where,
-            )
-    return np.asarray(out, dtype=np.int64)
-
-
-def _per_column(group: dict, key: str, default: float, count: int, file: str, where: str) -> np.ndarray:
-    """A group's ``scale`` or ``offset``: one finite number for every column, or a list with one per column."""
-    value = group.get(key, default)
-    values = value if isinstance(value, list) else [value] * count
-    if len(values) != count:
-        raise EgoXDataError(f"{len(values)} entries for {count} columns", file=file, field=where)
-    return np.array([check_number(v, file, f"{where}[{i}]") for i, v in enumerate(values)], dtype=np.float64)
-
-
-@dataclass
-class JointGroup:
-    """Source columns of one joint slot, the model joints they drive and the unit conversion.
-
-    A state column of :data:`ABSENT` is a joint the source lacks: its slot dimension is stored masked and its
-    model joints are held at its ``offset``; an absent action column uses the state value."""
-
-    state_columns: np.ndarray
-    action_columns: np.ndarray | None
-    model_joints: list[list[tuple[str, float, float]]]  # per column: (model joint, ratio, offset)
-    scale: np.ndarray
-    offset: np.ndarray
-
-    @property
-    def present(self) -> np.ndarray:
-        """Per column: whether the source has it."""
-        return self.state_columns != ABSENT
-
-    def values(self, state: np.ndarray, action: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """``(state values, commanded values)`` in model units for one frame."""
-        current = np.where(self.present, state[np.maximum(self.state_columns, 0)] * self.scale, 0.0) + self.offset
-        if action is None or self.action_columns is None:
-            return current, current
-        commanded = action[np.maximum(self.action_columns, 0)] * self.scale + self.offset
-        return current, np.where(self.action_columns != ABSENT, commanded, current)
-
-
-@dataclass
-class RobotMapping:
-    """A parsed, checked mapping file (see the module docstring)."""
-
-    file: str
-    raw: dict
-    spec: EmbodimentSpec
-    camera: str
-    state_key: str
-    action_key: str
-    action_source: str
-    task: str | None
-    model: str | Path | None
-    fu_frame: str | None
-    fu_forward: np.ndarray | None  # None: the default of the frame's kind
-    groups: dict[str, JointGroup] = field(default_factory=dict)
-    ee: dict[str, dict] = field(default_factory=dict)
-
-    @classmethod
-    def load(cls, path: str | Path, embodiment: str, features: dict) -> RobotMapping:
-        """Parse and check a mapping file against the source's ``features`` (``meta/info.json``); every problem
-        raises an EgoXDataError naming the mapping file and the field."""
-        path = Path(path)
-        file = str(path)
-        check_regular_file(path, "mapping")
-        try:
-            raw = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise EgoXDataError(f"unreadable mapping (not UTF-8 JSON): {err}", file=file) from None
-        if not isinstance(raw, dict):
-            raise EgoXDataError("a mapping is a JSON object {...}", file=file)
-        unknown = sorted(set(raw) - _MAPPING_KEYS)
-        if unknown:
-            raise EgoXDataError(f"unknown keys {unknown}; known: {sorted(_MAPPING_KEYS)}", file=file)
-        spec = get_embodiment(embodiment)
-        for key in ("camera", "state_key", "action_key", "model", "fu_frame", "task", "action_source"):
-            if raw.get(key) is not None and not isinstance(raw[key], str):
-                raise EgoXDataError(f"must be a string, got {raw[key]!r}", file=file, field=key)
-        cameras = sorted(key for key, ft in features.items() if ft.get("dtype") in ("video", "image"))
-        if raw.get("camera") not in cameras:
-            raise EgoXDataError(
-                f"{raw.get('camera')!r} is not a camera of the source dataset; its cameras are {cameras}",
-                file=file,
-                field="camera",
-            )
-        state_key, action_key = raw.get("state_key", "observation.state"), raw.get("action_key", "action")
-        for key, name in ((state_key, "state_key"), (action_key, "action_key")):
-            vectors = sorted(k for k, ft in features.items() if len(ft.get("shape", ())) == 1)
-            if key not in vectors:
-                raise EgoXDataError(
-                    f"{key!r} is not a vector feature of the source dataset; its vector features are {vectors}",
-                    file=file,
-                    field=name,
-                )
-        action_source = raw.get("action_source", "action")
-        if action_source not in ("action", "next_state"):
-            raise EgoXDataError("must be 'action' or 'next_state'", file=file, field="action_source")
-        fu_forward = raw.get("fu_forward")
-        if fu_forward is not None:
-            if not isinstance(fu_forward, list) or len(fu_forward) != 3:
-                raise EgoXDataError(f"must be 3 numbers, got {fu_forward!r}", file=file, field="fu_forward")
-            fu_forward = np.array([check_number(v, file, "fu_forward") for v in fu_forward])
-            if not np.linalg.norm(fu_forward) > 0:
-                raise EgoXDataError("the viewing axis is the zero vector", file=file, field="fu_forward")
-        mapping = cls(
-            file=file,
-            raw=raw,
-            spec=spec,
-            camera=raw["camera"],
-            state_key=state_key,
-            action_key=action_key,
-            action_source=action_source,
-            task=raw.get("task") or None,
-            model=_model_source(raw.get("model"), path.parent, file),
-            fu_frame=raw.get("fu_frame"),
-            fu_forward=fu_forward,
-        )
-        groups = (("robot_joints", spec.joint_names), ("ee_joints", spec.ee_joint_names), (BODY_JOINTS, None))
-        for slot, expected in groups:
-            group = raw.get(slot)
-            if group is None:
-                if expected:
-                    raise EgoXDataError(f"{spec.name} has {slot} {list(expected)}: map them", file=file, field=slot)
-                continue
-            if not isinstance(group, dict):
-                raise EgoXDataError("must be an object with 'columns'", file=file, field=slot)
-            columns = group.get("columns", [])
-            model_entries = group.get("model_joints", [])
-            if not isinstance(columns, list) or not isinstance(model_entries, list):
-                raise EgoXDataError("'columns' and 'model_joints' must be lists", file=file, field=slot)
-            if expected is None and (not columns or len(model_entries) != len(columns)):
-                raise EgoXDataError("columns and one model joint per column", file=file, field=slot)
-            if expected is not None and len(columns) != len(expected):
-                raise EgoXDataError(
-                    f"{len(columns)} columns, but {spec.name} has {len(expected)}: {list(expected)}",
-                    file=file,
-                    field=f"{slot}.columns",
-                )
-            state_columns = _resolve(columns, state_key, features, f"{slot}.columns", file)
-            action_cols = group.get("action_columns", columns)
-            model_joints = [_model_joints(j, file, f"{slot}.model_joints[{i}]") for i, j in enumerate(model_entries)]
-            if model_joints and len(model_joints) != len(columns):
-                raise EgoXDataError("one entry per column", file=file, field=f"{slot}.model_joints")
-            if expected is None and (state_columns == ABSENT).any():
-                raise EgoXDataError("body joints cannot be absent (null)", file=file, field=f"{slot}.columns")
-            if action_cols is not None and len(action_cols) != len(columns):
-                raise EgoXDataError(
-                    f"{len(action_cols)} entries for {len(columns)} columns", file=file, field=f"{slot}.action_columns"
-                )
-            mapping.groups[slot] = JointGroup(
-                state_columns=state_columns,
-                action_columns=None
-                if action_cols is None
-                else _resolve(action_cols, action_key, features, f"{slot}.action_columns", file),
-                model_joints=model_joints or [[] for _ in columns],
-                scale=_per_column(group, "scale", 1.0, len(columns), file, f"{slot}.scale"),
-                offset=_per_column(group, "offset", 0.0, len(columns), file, f"{slot}.offset"),
-            )
-        ee = raw.get("ee", {})
-        if not isinstance(ee, dict):
-            raise EgoXDataError("must be an object {side: ...}", file=file, field="ee")
-        for side in spec.sides:
-            entry = ee.get(side)
-            if not isinstance(entry, dict):
-                raise EgoXDataError(f"{spec.name} has a {side} end effector: map it", file=file, field=f"ee.{side}")
-            if "frame" in entry:
-                if mapping.model is None:
-                    raise EgoXDataError("an EE frame needs a 'model'", file=file, field=f"ee.{side}.frame")
-                keypoints = entry.get("keypoints")
-                if keypoints is not None and (not isinstance(keypoints, list) or len(keypoints) != spec.num_keypoints):
-                    raise EgoXDataError(
-                        f"{keypoints!r} is not a list of {spec.num_keypoints} frames: {list(spec.keypoint_names)}",
-                        file=file,
-                        field=f"ee.{side}.keypoints",
-                    )
-                for name, value in (("frame", entry["frame"]), *(("keypoints", k) for k in keypoints or [])):
-                    if not isinstance(value, str):
-                        raise EgoXDataError(f"{value!r} is not a frame name", file=file, field=f"ee.{side}.{name}")
-                mapping.ee[side] = {"frame": entry["frame"], "keypoints": keypoints}
-            else:
-                fmt = entry.get("format", "pose9")
-                if fmt not in POSE_FORMATS:
-                    raise EgoXDataError(f"format must be one of {sorted(POSE_FORMATS)}", file=file, field=f"ee.{side}")
-                cols = entry.get("state_columns", [])
-                if not isinstance(cols, list) or len(cols) != POSE_FORMATS[fmt]:
-                    raise EgoXDataError(
-                        f"{cols!r}: {POSE_FORMATS[fmt]} columns for format {fmt}",
-                        file=file,
-                        field=f"ee.{side}.state_columns",
-                    )
-                acols = entry.get("action_columns")
-                state_cols = _resolve(cols, state_key, features, f"ee.{side}.state_columns", file)
-                action_cols = (
-                    None if acols is None else _resolve(acols, action_key, features, f"ee.{side}.action_columns", file)
-                )
-                for where, resolved in (
-                    (f"ee.{side}.state_columns", state_cols),
-                    (f"ee.{side}.action_columns", action_cols),
-                ):
-                    if resolved is not None and (len(resolved) != POSE_FORMATS[fmt] or (resolved == ABSENT).any()):
-                        raise EgoXDataError(
-                            f"{POSE_FORMATS[fmt]} columns, none null, for format {fmt}", file=file, field=where
-                        )
-                mapping.ee[side] = {"format": fmt, "state": state_cols, "action": action_cols}
-        if mapping.fu_frame is not None and mapping.model is None:
-            raise EgoXDataError("fu_frame needs a 'model'", file=file, field="fu_frame")
-        return mapping
-
-
-def _model_joints(entry: object, file: str, where: str) -> list[tuple[str, float, float]]:
-    """One column's model joints as (name, ratio, offset): a name, or a list of names and mimic laws."""
-    out = []
-    for joint in [entry] if isinstance(entry, str) else entry if isinstance(entry, list) else [entry]:
-        if isinstance(joint, str):
-            out.append((joint, 1.0, 0.0))
-        elif isinstance(joint, dict) and isinstance(joint.get("joint"), str) and set(joint) <= _MIMIC_KEYS:
-            ratio = check_number(joint.get("ratio", 1.0), file, f"{where}.ratio")
-            out.append((joint["joint"], ratio, check_number(joint.get("offset", 0.0), file, f"{where}.offset")))
-        else:
-            raise EgoXDataError(
-                f"{joint!r} is not a joint name or a {{joint, ratio, offset}} law", file=file, field=where
-            )
-    return out
-
-
-def _model_source(model: str | None, base: Path, file: str) -> str | Path | None:
-    """A mapping's ``model``: a file relative to the mapping's directory, or ``egox:<embodiment>`` as is."""
-    if not model:
-        return None
-    if model.startswith(EGOX_MODEL_PREFIX):
-        return model
-    path = base / model
-    if not path.is_file():
-        raise EgoXDataError(f"model file {path} does not exist or is not a regular file", file=file, field="model")
-    return path
 
 
 def _direct_pose(values: np.ndarray, fmt: str) -> np.ndarray:
@@ -383,11 +72,11 @@ class _Kinematics:
             self.fu_forward = CAMERA_FORWARD if self.fu is not None and self.fu[0] == "camera" else FRAME_FORWARD
         self.ee = {}
         for side, entry in mapping.ee.items():
-            if "frame" in entry:
-                frame = self._resolve(f"ee.{side}.frame", lambda e=entry: fk.frame(e["frame"]))
+            if isinstance(entry, FrameEndEffector):
+                frame = self._resolve(f"ee.{side}.frame", lambda e=entry: fk.frame(e.frame))
                 keypoints = [
                     self._resolve(f"ee.{side}.keypoints[{i}]", lambda k=k: fk.frame(k))
-                    for i, k in enumerate(entry["keypoints"] or [])
+                    for i, k in enumerate(entry.keypoints or [])
                 ]
                 self.ee[side] = (frame, keypoints)
 
@@ -433,11 +122,11 @@ def _frame_kinematics(
     target_world_from_fu, target_ee = kin.world(commanded)
     world_from_fu, ee = kin.world(measured)
     for side, entry in mapping.ee.items():
-        if "format" in entry:  # direct EE poses, given in F_u
-            pose = world_from_fu @ _direct_pose(state[entry["state"]], entry["format"])
-            if entry["action"] is not None:
-                target = world_from_fu @ _direct_pose(action[entry["action"]], entry["format"])
-            ee[side], target_ee[side] = (pose, None), (pose if entry["action"] is None else target, None)
+        if isinstance(entry, ColumnEndEffector):  # direct EE poses, given in F_u
+            pose = world_from_fu @ _direct_pose(state[entry.state], entry.format)
+            if entry.action is not None:
+                target = world_from_fu @ _direct_pose(action[entry.action], entry.format)
+            ee[side], target_ee[side] = (pose, None), (pose if entry.action is None else target, None)
     return _FrameKinematics(measured, world_from_fu, ee, target_world_from_fu, target_ee)
 
 

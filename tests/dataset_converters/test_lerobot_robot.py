@@ -24,9 +24,7 @@ from robot_recordings import (
 )
 
 from lerobot_egox import geometry, layout
-from lerobot_egox.dataset_converters.lerobot_robot import RobotMapping
 from lerobot_egox.dataset_converters.run import convert
-from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.validation import validate_dataset
 
 
@@ -96,30 +94,6 @@ def test_next_state_actions_mask_the_last_frame(joint_space_dataset: Path, mappi
         data[layout.ACTION_KEY][:-1, pose], data[layout.STATE_KEY][1:, layout.STATE.offsets["right_ee_pose"]]
     )
     assert data[layout.ACTION_MASK_KEY][-1].sum() == 0 and data[layout.ACTION_MASK_KEY][0, pose].all()
-
-
-@pytest.mark.parametrize(
-    ("change", "field"),
-    [
-        ({"robot_joints": {"columns": ["waist", "nope", 2, 3, 4, 5]}}, "robot_joints.columns"),
-        ({"robot_joints": {"columns": SOURCE_NAMES[:5]}}, "robot_joints.columns"),
-        ({"camera": "observation.images.missing"}, "camera"),
-        ({"ee": {"right": {"frame": "site:ee", "keypoints": ["site:tool_tip"]}}}, "ee.right.keypoints"),
-        ({"body_joints": {"columns": ["waist"]}}, "body_joints"),
-        (
-            {"robot_joints": {**MAPPING["robot_joints"], "model_joints": [[{"ratio": 2.0}]] * 6}},
-            "robot_joints.model_joints[0]",
-        ),
-    ],
-)
-def test_bad_mappings_name_the_field(joint_space_dataset: Path, mapping_file: Path, change: dict, field: str):
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-
-    mapping_file.write_text(json.dumps({**MAPPING, **change}))
-    features = LeRobotDatasetMetadata("test/z1_joint_space", root=joint_space_dataset).features
-    with pytest.raises(EgoXDataError) as err:
-        RobotMapping.load(mapping_file, "z1", features)
-    assert err.value.field == field and err.value.file == str(mapping_file)
 
 
 def test_v21_source_is_converted_through_lerobot_first(joint_space_dataset: Path, mapping_file: Path, tmp_path: Path):

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from lerobot_egox import layout
-from lerobot_egox.dataset_converters.lerobot_robot import RobotMapping, source_episodes
+from lerobot_egox.dataset_converters.lerobot_robot import source_episodes
+from lerobot_egox.dataset_converters.robot_mapping import RobotMapping
 from lerobot_egox.dataset_converters.run import convert
 
 MAPPINGS = sorted((Path(__file__).parents[2] / "lerobot_egox" / "dataset_converters" / "mappings").glob("*.json"))
