@@ -14,6 +14,7 @@ from collections import Counter
 
 from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.repair import blocking_violations, repair_dataset
+from lerobot_egox.scripts.flags import add_flag
 from lerobot_egox.statistics import REPAIR_COMMAND
 from lerobot_egox.validation import Violation, describe_error, validate_dataset
 
@@ -24,7 +25,7 @@ def _report(root: str, violations: list[Violation], limit: int) -> None:
     for violation in violations[:limit]:
         print(violation)
     if len(violations) > limit:
-        print(f"... and {len(violations) - limit} more (--max-report 0 prints all)")
+        print(f"... and {len(violations) - limit} more (--max_report 0 prints all)")
     kinds = Counter(v.field.split("[")[0] + ": " + v.message.split(" (")[0].split("; ")[0] for v in violations)
     print(f"\n{len(violations)} violations in {root}:")
     for kind, count in kinds.most_common():
@@ -36,7 +37,14 @@ def _report(root: str, violations: list[Violation], limit: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="egox-validate", description=__doc__)
     parser.add_argument("--root", required=True, help="dataset root (the folder holding meta/, data/, videos/)")
-    parser.add_argument("--max-report", type=int, default=200, help="violations to print (0 = all); all are counted")
+    add_flag(
+        parser,
+        "--max_report",
+        deprecated="--max-report",
+        type=int,
+        default=200,
+        help="violations to print (0 = all); all are counted",
+    )
     parser.add_argument(
         "--repair",
         action="store_true",
