@@ -192,7 +192,7 @@ def test_a_new_embodiment_and_task_run_in_the_env_with_their_expert_and_in_egox_
     assert np.count_nonzero(steps[0].observation["agent_pos"]) > 0
 
     root = tmp_path / "tiny_lift"
-    argv = ["--embodiment=tiny_arm", "--task=tiny_lift", "--episodes=2", f"--root={root}", "--image-size", "32", "32"]
+    argv = ["--embodiment=tiny_arm", "--task=tiny_lift", "--episodes=2", f"--root={root}", "--image_size", "32", "32"]
     assert collect.main(argv) == 0
     assert validate_dataset(root) == []
 
