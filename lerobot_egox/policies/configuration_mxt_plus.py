@@ -62,6 +62,8 @@ DREAM_IMAGE_SOURCE = "image"
 DREAM_STATE_SOURCES = ("robot_joints", "ee_joints")
 DREAM_TARGETS = ("latent", "state")
 MISSING_MODALITY_MODES = ("mask", "placeholder")
+ACTION_FRAMES = ("absolute", "chunk_relative")
+ACTION_HEADS = ("l1", "flow")
 EGOX_INPUTS = (layout.STATE_KEY, layout.STATE_MASK_KEY, layout.ACTION_MASK_KEY, layout.EMBODIMENT_ID_KEY)
 
 
@@ -143,6 +145,15 @@ class MXTPlusConfig(PreTrainedConfig):
     # Whether the embodiment latent of A_e enters the trunk as a token; latent dreaming needs it.
     embodiment_token: bool = True
 
+    # Frame of the EE-pose action targets: absolute (the current F_u, as stored) or chunk_relative (each step relative
+    # to the end effector at the chunk's first frame, EgoScale's (W_0)^-1 W_t; policies/action_frames.py).
+    action_frame: str = "absolute"
+    # Action experts: l1 (an MLP per slot predicting the chunk, L1 loss) or flow (a conditional flow-matching MLP per
+    # slot, sampled from noise; policies/flow_head.py).
+    action_head: str = "l1"
+    # Euler integration steps from noise to a chunk at inference with action_head=flow.
+    flow_steps: int = 10
+
     # Embodiments with tokenizers and experts; filled from the training dataset's per-embodiment statistics, and
     # extended when finetuning on a dataset with a new embodiment.
     embodiments: list[str] = field(default_factory=list)
@@ -195,6 +206,12 @@ class MXTPlusConfig(PreTrainedConfig):
             raise ValueError(f"dim_model {self.dim_model} must be divisible by n_heads {self.n_heads}")
         if self.missing_modality not in MISSING_MODALITY_MODES:
             raise ValueError(f"missing_modality must be one of {MISSING_MODALITY_MODES}, got {self.missing_modality!r}")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
+        if self.action_head not in ACTION_HEADS:
+            raise ValueError(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
+        if self.flow_steps < 1:
+            raise ValueError(f"flow_steps must be >= 1, got {self.flow_steps}")
         if self.n_obs_steps != 1:
             raise ValueError(f"MXT+ uses one observation step; got n_obs_steps={self.n_obs_steps}")
         if self.image_augmentation not in IMAGE_AUGMENTATIONS:

@@ -37,6 +37,7 @@ from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import EmbodimentSpec, embodiment_by_id, get_embodiment
+from lerobot_egox.policies.action_frames import ChunkFrame, chunk_relative_stats
 from lerobot_egox.policies.action_masks import ChunkActionMasks
 from lerobot_egox.policies.configuration_mxt_plus import (
     DREAM_IMAGE_SOURCE,
@@ -44,6 +45,7 @@ from lerobot_egox.policies.configuration_mxt_plus import (
     MXTConfig,
     MXTPlusConfig,
 )
+from lerobot_egox.policies.flow_head import FlowMatchingExpert
 from lerobot_egox.statistics import embodiments_in_stats, frame_count, valid_stats
 
 IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
@@ -288,10 +290,7 @@ class EmbodimentModules(nn.Module):
         self.embodiment_token_norm = nn.LayerNorm(d) if self.embodiment_tokenizer is not None else None
         trunk_out = config.n_output_tokens * d
         self.action_experts = nn.ModuleDict(
-            {
-                slot: _mlp(trunk_out, config.expert_hidden_dim, config.chunk_size * size)
-                for slot, size in self.action_slots.items()
-            }
+            {slot: _action_expert(config, size) for slot, size in self.action_slots.items()}
         )
         self.dream_expert = None
         if config.dreaming and self.dream_target_dim(config):
@@ -315,6 +314,15 @@ class EmbodimentModules(nn.Module):
         for slot in self.dream_state_slots():
             modules[slot] = self.state_encoders[slot]
         return nn.ModuleDict(modules)
+
+
+def _action_expert(config: MXTPlusConfig, slot_size: int) -> nn.Module:
+    """One action slot's expert: an MLP from the flattened trunk output to the chunk (``action_head=l1``), or a
+    flow-matching expert whose call samples the chunk (``action_head=flow``)."""
+    trunk_out, out = config.n_output_tokens * config.dim_model, config.chunk_size * slot_size
+    if config.action_head == "flow":
+        return FlowMatchingExpert(trunk_out, config.chunk_size, slot_size, config.expert_hidden_dim, config.flow_steps)
+    return _mlp(trunk_out, config.expert_hidden_dim, out)
 
 
 def _encode_dream_sources(
@@ -408,6 +416,13 @@ class MXTPlusPolicy(PreTrainedPolicy):
         # The training dataset's per-frame action masks (not saved): masks the loss at every chunk step.
         self.chunk_action_masks = ChunkActionMasks.from_dataset(dataset_meta.root) if dataset_meta is not None else None
         self.specs = {name: get_embodiment(name) for name in names}
+        # chunk_relative: each embodiment's EE-pose transform, and the statistics of its targets (from the files).
+        self.chunk_frames = None
+        self.chunk_relative_stats = None
+        if config.action_frame == "chunk_relative":
+            self.chunk_frames = {name: ChunkFrame(spec) for name, spec in self.specs.items()}
+            if dataset_meta is not None:
+                self.chunk_relative_stats = chunk_relative_stats(dataset_meta.root, config.chunk_size)
         self.embodiment_modules = nn.ModuleDict({name: EmbodimentModules(self.specs[name], config) for name in names})
         self.n_tokens_per_slot = config.n_state_tokens
         self.n_tokens = config.n_image_tokens + len(layout.STATE.slots) * config.n_state_tokens
@@ -455,9 +470,25 @@ class MXTPlusPolicy(PreTrainedPolicy):
             )
         for name in names:
             self.embodiment_modules[name].normalizer.set_stats(dataset_stats, name)
+            if self.chunk_frames is not None:
+                self._set_chunk_relative_stats(name)
         self.mixture_weights = mixture_weights(
             {name: frame_count(dataset_stats, name) for name in names}, self.config.mixture_balance
         )
+
+    def _set_chunk_relative_stats(self, name: str) -> None:
+        """Normalise the EE-pose actions of ``name`` with the statistics of its chunk-relative targets."""
+        if self.chunk_relative_stats is None or name not in self.chunk_relative_stats:
+            raise ValueError(
+                f"--policy.action_frame=chunk_relative normalises EE-pose actions with statistics of the training "
+                f"dataset's chunks, computed from its files, and has none for embodiment {name!r}: build the policy "
+                "with the dataset's metadata (make_policy(config, ds_meta=...), as lerobot-train does)"
+            )
+        norm = self.embodiment_modules[name].normalizer
+        for slot, (mean, std) in self.chunk_relative_stats[name].items():
+            span = layout.ACTION.offsets[slot]
+            norm.action_mean[span] = torch.as_tensor(mean, dtype=norm.action_mean.dtype)
+            norm.action_std[span] = torch.as_tensor(std, dtype=norm.action_std.dtype)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: Any, *, dataset_stats: dict | None = None, **kwargs: Any):
@@ -621,8 +652,13 @@ class MXTPlusPolicy(PreTrainedPolicy):
         for name, rows in groups:
             norm = self.embodiment_modules[name].normalizer
             structural = torch.as_tensor(self.specs[name].action_mask, device=hidden.device)
-            chunk = self._predict(name, self._take(hidden, rows))
-            chunk = (chunk * norm.action_std + norm.action_mean) * structural
+            chunk = self._predict(name, self._take(hidden, rows)) * norm.action_std + norm.action_mean
+            if self.chunk_frames is not None:
+                state, mask = (
+                    self._take(_current(batch[k], 1), rows) for k in (layout.STATE_KEY, layout.STATE_MASK_KEY)
+                )
+                chunk = self.chunk_frames[name].to_absolute(state, mask, chunk)
+            chunk = chunk * structural
             out = chunk if rows is None else out.index_copy(0, rows, chunk)
         return out
 
@@ -649,16 +685,34 @@ class MXTPlusPolicy(PreTrainedPolicy):
         """Per action slot: per-sample masked L1 on normalised actions (mean over the valid dims of the unpadded
         steps, ``valid`` from :meth:`_target_valid`) and which samples have any valid target."""
         norm = self.embodiment_modules[name].normalizer
-        pred = self._predict(name, hidden)
-        target = (self._take(batch[layout.ACTION_KEY], rows) - norm.action_mean) / norm.action_std
-        weight = self._take(valid, rows).to(pred.dtype)
-        err = (pred - target).abs() * weight
+        action, valid = self._take(batch[layout.ACTION_KEY], rows), self._take(valid, rows)
+        if self.chunk_frames is not None:
+            state, mask = (self._take(_current(batch[k], 1), rows) for k in (layout.STATE_KEY, layout.STATE_MASK_KEY))
+            action, valid = self.chunk_frames[name].to_relative(state, mask, action, valid)
+        weight = valid.to(hidden.dtype)
+        target = (action - norm.action_mean) / norm.action_std * weight
+        err = self._action_errors(name, hidden, target) * weight
         out = {}
         for slot in self.embodiment_modules[name].action_slots:
             sl = layout.ACTION.offsets[slot]
             total = weight[..., sl].sum((1, 2))
             out[slot] = (err[..., sl].sum((1, 2)) / total.clamp_min(1.0), total > 0)
         return out
+
+    def _action_errors(self, name: str, hidden: Tensor, target: Tensor) -> Tensor:
+        """Per-element training error (n, chunk, 57) of the action head against normalised targets (0 where
+        masked): the L1 of the prediction, or the flow head's squared velocity error."""
+        if self.config.action_head == "l1":
+            return (self._predict(name, hidden) - target).abs()
+        mods = self.embodiment_modules[name]
+        err = torch.zeros_like(target)
+        for slot, size in mods.action_slots.items():
+            dims = slice(layout.ACTION.offsets[slot].start, layout.ACTION.offsets[slot].start + size)
+            flat = target[..., dims].flatten(1)
+            err[..., dims] = (
+                mods.action_experts[slot].velocity_error(hidden.flatten(1), flat).view(target[..., dims].shape)
+            )
+        return err
 
     def _target_valid(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, chunk, 57) bool validity of the action targets: the action mask of frame ``index + s`` at chunk step
