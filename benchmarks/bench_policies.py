@@ -10,6 +10,8 @@ Prints a table and optionally writes JSON.
     .venv/bin/python benchmarks/bench_policies.py                      # small preset, 96x96, batch 8
     .venv/bin/python benchmarks/bench_policies.py --preset paper --policies mxt_plus,mxt
     .venv/bin/python benchmarks/bench_policies.py --compare-action-masks   # per-chunk-step vs current-frame mask
+    .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus --compare-action-heads   # flow vs L1 expert
+    .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus --compare-action-frames  # chunk-relative
 """
 
 from __future__ import annotations
@@ -35,7 +37,11 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _policy_config(policy_type: str, preset: str):
+# MXT+/MXT option variants timed next to the default by --compare-action-heads / --compare-action-frames.
+VARIANTS = {"flow": {"action_head": "flow"}, "chunk_relative": {"action_frame": "chunk_relative"}}
+
+
+def _policy_config(policy_type: str, preset: str, overrides: dict | None = None):
     from lerobot.policies.factory import make_policy_config
 
     kwargs = {"device": "cpu", "push_to_hub": False}
@@ -43,14 +49,19 @@ def _policy_config(policy_type: str, preset: str):
         kwargs["pretrained_backbone_weights"] = None  # stock defaults otherwise (no downloads)
     else:
         kwargs["preset"] = preset
-    return make_policy_config(policy_type, **kwargs)
+    return make_policy_config(policy_type, **kwargs, **(overrides or {}))
 
 
 class _Bench:
     """One policy built as lerobot-train builds it, its optimizer, preloaded batches and timed steps."""
 
     def __init__(
-        self, policy_type: str, root: Path, args: argparse.Namespace, current_frame_mask: bool = False
+        self,
+        policy_type: str,
+        root: Path,
+        args: argparse.Namespace,
+        current_frame_mask: bool = False,
+        variant: str | None = None,
     ) -> None:
         import torch
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
@@ -63,9 +74,12 @@ class _Bench:
 
         torch.manual_seed(0)
         self.policy_type = policy_type
-        self.key = policy_type + ("/current_frame_mask" if current_frame_mask else "")
+        self.key = (
+            policy_type + ("/current_frame_mask" if current_frame_mask else "") + (f"/{variant}" if variant else "")
+        )
         meta = LeRobotDatasetMetadata(REPO_ID, root=root)
-        self.policy = make_policy(_policy_config(policy_type, args.preset), ds_meta=meta)
+        config = _policy_config(policy_type, args.preset, VARIANTS.get(variant))
+        self.policy = make_policy(config, ds_meta=meta)
         if current_frame_mask:  # the loss masked with the current frame's action mask at every chunk step
             self.policy.chunk_action_masks = None
         pre, _ = make_pre_post_processors(self.policy.config, dataset_stats=meta.stats)
@@ -149,6 +163,9 @@ def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -
     benches = [_Bench(t, root, args) for t in policy_types]
     if args.compare_action_masks:
         benches += [_Bench(t, root, args, current_frame_mask=True) for t in policy_types if t != "act"]
+    for flag, variant in ((args.compare_action_heads, "flow"), (args.compare_action_frames, "chunk_relative")):
+        if flag:
+            benches += [_Bench(t, root, args, variant=variant) for t in policy_types if t != "act"]
     for bench in benches:
         for _ in range(args.warmup):
             bench.train_step(timed=False)
@@ -231,6 +248,16 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="also time MXT+/MXT steps masking the loss with the current frame's action mask only",
     )
+    parser.add_argument(
+        "--compare-action-heads",
+        action="store_true",
+        help="also time MXT+/MXT with the flow-matching action expert (action_head=flow) against the L1 expert",
+    )
+    parser.add_argument(
+        "--compare-action-frames",
+        action="store_true",
+        help="also time MXT+/MXT with chunk-relative EE-pose actions (action_frame=chunk_relative)",
+    )
     parser.add_argument("--root", type=Path, help="an existing dataset written for this benchmark (else a temp one)")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -255,6 +282,9 @@ def main(argv: list[str] | None = None) -> None:
         result.update(timings[result["policy"]])
         if f"{result['policy']}/current_frame_mask" in timings:
             result["current_frame_mask_step_ms"] = timings[f"{result['policy']}/current_frame_mask"]["step_ms"]
+        for variant in VARIANTS:
+            if f"{result['policy']}/{variant}" in timings:
+                result[variant] = timings[f"{result['policy']}/{variant}"]
         per_sample_s = 1 / result["train_samples_per_s"] + 1 / result["load_samples_per_s"]
         result["train_with_loading_samples_per_s"] = 1 / per_sample_s  # loading not overlapped (num_workers 0)
     _report(results, args)
@@ -301,6 +331,18 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
                 f"{r['policy']} step with per-chunk-step action masks {r['step_ms']:.1f} ms, with the current frame's "
                 f"mask only {r['current_frame_mask_step_ms']:.1f} ms "
                 f"({100 * (r['step_ms'] / r['current_frame_mask_step_ms'] - 1):+.0f}%)"
+            )
+    for r in results:
+        for variant, option in VARIANTS.items():
+            if variant not in r:
+                continue
+            timed = r[variant]
+            option_text = ", ".join(f"{k}={v}" for k, v in option.items())
+            print(
+                f"{r['policy']} with {option_text}: inference latency per chunk {timed['latency_ms_median']:.2f} ms, "
+                f"{timed['latency_ms_median'] / r['latency_ms_median']:.2f}x the default's "
+                f"({r['latency_ms_median']:.2f} ms); training step {timed['step_ms']:.1f} ms, "
+                f"{timed['step_ms'] / r['step_ms']:.2f}x the default's ({r['step_ms']:.1f} ms)"
             )
     if args.json:
         settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}

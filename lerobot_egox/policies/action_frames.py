@@ -51,7 +51,7 @@ def _transforms(vector: np.ndarray, valid: np.ndarray, slot: str) -> tuple[np.nd
     rotation); invalid poses become the identity, so nothing downstream divides by a zero rotation column."""
     span = layout.ACTION.offsets[slot]
     pose, ok = vector[..., span], valid[..., span].all(-1)
-    ok = ok & ~geometry.rot6d_is_degenerate(pose)
+    ok = ok & ~geometry.rot6d_is_degenerate(pose[..., 3:])
     identity = geometry.pose9_from_transform(np.eye(4))
     return geometry.transform_from_pose9(np.where(ok[..., None], pose, identity)), ok
 

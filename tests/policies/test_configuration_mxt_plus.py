@@ -62,11 +62,19 @@ def test_dreaming_loads_future_observations_and_mxt_does_not():
         ("mxt_plus", {"mixture_balance": 1.5}, "mixture_balance"),
         ("mxt_plus", {"embodiment_loss_weights": {"spot": 1.0}}, "embodiment_loss_weights"),
         ("mxt_plus", {"dream_center_momentum": 1.0}, "dream_center_momentum"),
+        ("mxt_plus", {"action_frame": "world"}, "action_frame must be one of"),
+        ("mxt", {"action_head": "diffusion"}, "action_head must be one of"),
+        ("mxt_plus", {"action_head": "flow", "flow_steps": 0}, "flow_steps must be >= 1"),
     ],
 )
 def test_bad_settings_fail_with_a_message(policy_type, overrides, message):
     with pytest.raises(ValueError, match=message):
         make_policy_config(policy_type, device="cpu", **overrides)
+
+
+def test_egoscale_options_are_off_by_default():
+    config = make_policy_config("mxt_plus", device="cpu")
+    assert (config.action_frame, config.action_head) == ("absolute", "l1")
 
 
 def test_optimizer_preset_follows_the_config():
