@@ -10,7 +10,8 @@ Per embodiment ``e`` the policy owns (in ``self.embodiment_modules[e]``):
 - the embodiment tokenizer ``A_e``: one-query cross-attention over the dreaming sources' features (image features,
   ``robot_joints``, ``ee_joints``, each plus a learned source embedding) giving one embodiment latent, which also
   enters the trunk as a token;
-- one MLP action expert per action slot, predicting every step of the chunk;
+- one MLP action expert per action slot, predicting every step of the chunk (``action_head=flow``: a
+  flow-matching expert sampling it, ``lerobot_egox.policies.flow_head``);
 - with dreaming, a dreaming expert predicting one latent per offset in K, and EMA teachers of the dreaming
   sources' encoders and of ``A_e`` (``self.teachers[e]``) that give the stop-gradient targets.
 
@@ -18,7 +19,9 @@ All embodiments share one encoder-decoder trunk with a fixed set of output token
 is grouped by embodiment for the tokenizers and experts and runs the trunk once. States and actions are
 normalised per embodiment over valid dimensions (``lerobot_egox.statistics.valid_stats``); the policy returns
 unnormalised actions. The action loss counts, at chunk step ``s``, the dimensions valid in the action mask of frame
-``index + s``, read from the training dataset's files (``lerobot_egox.policies.action_masks``).
+``index + s``, read from the training dataset's files (``lerobot_egox.policies.action_masks``). With
+``action_frame=chunk_relative`` the EE-pose actions are trained relative to the chunk's first frame, with their own
+statistics, and made absolute again at inference (``lerobot_egox.policies.action_frames``).
 """
 
 from __future__ import annotations
@@ -682,8 +685,10 @@ class MXTPlusPolicy(PreTrainedPolicy):
     def _action_losses(
         self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None, valid: Tensor
     ) -> dict:
-        """Per action slot: per-sample masked L1 on normalised actions (mean over the valid dims of the unpadded
-        steps, ``valid`` from :meth:`_target_valid`) and which samples have any valid target."""
+        """Per action slot: per-sample masked error (:meth:`_action_errors`) on normalised actions (mean over the valid
+        dims of the unpadded steps, ``valid`` from :meth:`_target_valid`) and which samples have any valid target.
+        With ``action_frame=chunk_relative`` the EE-pose targets are relative to the chunk's first frame
+        (``lerobot_egox.policies.action_frames``) and valid only where the current frame has the reference pose."""
         norm = self.embodiment_modules[name].normalizer
         action, valid = self._take(batch[layout.ACTION_KEY], rows), self._take(valid, rows)
         if self.chunk_frames is not None:

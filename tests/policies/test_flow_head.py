@@ -40,9 +40,18 @@ def _bimodal(n: int, generator: torch.Generator) -> torch.Tensor:
     return sign * MODE + SPREAD * torch.randn(n, CHUNK * SLOT, generator=generator)
 
 
-def _train(expert: torch.nn.Module, condition: torch.Tensor, steps: int = 1500) -> None:
+def _train(expert: torch.nn.Module, condition: torch.Tensor, steps: int = 800) -> None:
     generator = torch.Generator().manual_seed(1)
     optimizer = torch.optim.Adam(expert.parameters(), lr=2e-3)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # these MLPs are too small to share out; on a busy CPU threads only wait for each other
+    try:
+        _steps(expert, condition, optimizer, generator, steps)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _steps(expert, condition, optimizer, generator, steps: int) -> None:
     for _ in range(steps):
         target = _bimodal(256, generator)
         cond = condition.expand(256, -1)

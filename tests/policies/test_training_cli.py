@@ -170,3 +170,35 @@ def test_lerobot_train_masks_the_loss_per_chunk_step_on_an_episode_subset(hand_l
     lines = step_lines(log)
     assert len(lines) == 3, log[-3000:]
     assert all(np.isfinite(metric(line, "action_loss")) and metric(line, "dream_loss") > 0 for line in lines)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("lerobot_cli")
+def test_lerobot_train_with_the_egoscale_options_saves_a_policy_that_acts(two_embodiment_dataset, tmp_path):
+    """``--policy.action_frame=chunk_relative --policy.action_head=flow`` through the stock lerobot-train; the
+    checkpoint keeps both options and the chunk-relative statistics, and acts on a lerobot-eval style frame."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_egox.policies import MXTPlusPolicy
+    from lerobot_egox.policies.action_frames import chunk_relative_stats
+
+    options = ("--policy.action_frame=chunk_relative", "--policy.action_head=flow", "--policy.flow_steps=3")
+    log = lerobot_train(tmp_path / "run", two_embodiment_dataset, "local/xarm7_g1", "--policy.type=mxt_plus", *options)
+    assert all(np.isfinite(metric(line, "action_loss")) for line in step_lines(log))
+    model_dir = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
+    policy = MXTPlusPolicy.from_pretrained(model_dir)
+    assert (policy.config.action_frame, policy.config.action_head, policy.config.flow_steps) == (
+        "chunk_relative",
+        "flow",
+        3,
+    )
+    mean, _ = chunk_relative_stats(two_embodiment_dataset, policy.config.chunk_size)["xarm7"]["right_ee_pose"]
+    span = layout.ACTION.offsets["right_ee_pose"]
+    np.testing.assert_allclose(policy.embodiment_modules["xarm7"].normalizer.action_mean[span].numpy(), mean, atol=1e-6)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(model_dir))
+    item = LeRobotDataset("local/xarm7_g1", root=two_embodiment_dataset)[0]
+    batch = {k: v.unsqueeze(0) for k, v in item.items() if isinstance(v, torch.Tensor) and k.startswith("observation.")}
+    batch[layout.EMBODIMENT_ID_KEY] = batch[layout.EMBODIMENT_ID_KEY].reshape(1, 1).float()  # as lerobot-eval does
+    action = post(policy.select_action(pre(batch)))
+    assert action.shape == (1, layout.ACTION.size) and torch.isfinite(action).all()
