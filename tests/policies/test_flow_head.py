@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from lerobot.policies.factory import make_policy_config
 from mxt_testing import build_policy, training_batches
 
 from lerobot_egox import layout
@@ -20,6 +19,8 @@ SPREAD = 0.05  # per-element noise around each mode
 
 def _toy_config(action_head: str):
     """A tiny MXT+ config: the experts read a 16-wide condition (1 output token of width 16)."""
+    from lerobot.policies.factory import make_policy_config  # after lerobot_egox, which picks the video decoder
+
     return make_policy_config(
         "mxt_plus",
         device="cpu",
