@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import embodiment_by_id, get_embodiment
-from lerobot_egox.statistics import KNOWN_IDS
+from lerobot_egox.statistics import known_embodiment_ids
 
 INFO_FILE = "meta/info.json"
 DATA_FILES = "data/*/*.parquet"
@@ -57,7 +57,7 @@ def embodiment_counts(tables: Iterable[pa.Table]) -> EpisodeCounts:
         ids = table.column(layout.EMBODIMENT_ID_KEY).to_numpy().reshape(-1)
         episode_index = table.column("episode_index").to_numpy()
         for emb_id in np.unique(ids):
-            if int(emb_id) not in KNOWN_IDS:
+            if int(emb_id) not in known_embodiment_ids():
                 continue
             name = embodiment_by_id(int(emb_id)).name
             rows = ids == emb_id

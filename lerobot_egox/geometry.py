@@ -172,6 +172,16 @@ def transform_from_pose9(pose: np.ndarray) -> np.ndarray:
     return se3(matrix_from_rot6d(pose[..., 3:9]), pose[..., :3])
 
 
+def relative_transform(reference: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """``inv(T_w_ref) @ T_w_x``: the pose of x expressed in the reference frame."""
+    return se3_inverse(reference) @ transform
+
+
+def chunk_relative(chunk: np.ndarray) -> np.ndarray:
+    """EgoScale's relative chunk ``dW_t = inv(W_0) W_t`` for a ``(..., H, 4, 4)`` pose chunk."""
+    return se3_inverse(chunk[..., :1, :, :]) @ chunk
+
+
 def gravity_aligned_frame(
     world_from_camera: np.ndarray,
     camera_forward: np.ndarray,

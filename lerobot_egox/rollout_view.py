@@ -182,7 +182,7 @@ def run_rollout(
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_config, policy_cfg=policy_config)
     probe = _PolicyProbe(preprocessor, postprocessor, env_postprocessor)
     envs = make_env(env_config, n_envs=1)
-    env = envs[env_config.type][0]
+    env = envs[env_config.task_group][0]
     try:
         with torch.no_grad():
             data = rollout(

@@ -29,7 +29,13 @@ from lerobot_egox.embodiments import EMBODIMENTS, embodiment_by_id
 # entry. Dimensions that barely move (a fixed camera's body pose, the keypoints of a rigid tool) then stay near 0
 # instead of turning simulation noise into inputs of many standard deviations.
 MIN_STD = 1e-2
-KNOWN_IDS = frozenset(spec.id for spec in EMBODIMENTS.values())
+
+
+def known_embodiment_ids() -> frozenset[int]:
+    """Ids of the registered embodiments, read at call time (``embodiments.add_embodiment`` can add more)."""
+    return frozenset(spec.id for spec in EMBODIMENTS.values())
+
+
 # How to restore per-embodiment statistics (and ``meta/egox.json``) that a stock LeRobot tool dropped.
 REPAIR_COMMAND = "egox-validate --root {root} --repair"
 
@@ -91,13 +97,14 @@ def embodiment_stats(tables: Iterable[pa.Table]) -> dict[str, dict[str, np.ndarr
     """The per-embodiment entries of ``meta/stats.json`` (see the module docstring) computed from data tables with
     the EgoX columns; rows of an unknown embodiment id are left out."""
     running: dict[tuple[str, str], RunningStats] = {}
+    known_ids = known_embodiment_ids()
     for table in tables:
         ids = table.column(layout.EMBODIMENT_ID_KEY).to_numpy().reshape(-1)
         for vector in layout.VECTORS.values():
             values = vector_column(table, vector.key, vector.size)
             mask = vector_column(table, layout.MASK_KEYS[vector.key], vector.size)
             for emb_id in np.unique(ids):
-                if int(emb_id) not in KNOWN_IDS:
+                if int(emb_id) not in known_ids:
                     continue
                 rows = ids == emb_id
                 key = (vector.key, embodiment_by_id(int(emb_id)).name)

@@ -51,6 +51,7 @@ def test_se3_inverse_and_composition(q1, t1, q2, t2):
     b = geometry.se3(geometry.matrix_from_quat(q2), t2)
     assert np.allclose(a @ geometry.se3_inverse(a), np.eye(4), atol=1e-9)
     assert np.allclose(geometry.se3_inverse(a @ b), geometry.se3_inverse(b) @ geometry.se3_inverse(a), atol=1e-9)
+    assert np.allclose(geometry.relative_transform(a, a @ b), b, atol=1e-9)
     pose = geometry.pose9_from_transform(a)
     assert np.allclose(geometry.transform_from_pose9(pose), a, atol=1e-9)
 
@@ -64,6 +65,15 @@ def test_batched_shapes_and_points():
     assert moved.shape == (5, 7, 3)
     assert np.allclose(back, points)
     assert geometry.quat_from_matrix(transforms[:, :3, :3]).shape == (5, 4)
+
+
+def test_chunk_relative_cancels_a_common_frame():
+    rng = np.random.default_rng(1)
+    chunk = random_transforms(rng, 6)
+    egomotion = random_transforms(rng, 1)[0]
+    relative = geometry.chunk_relative(chunk)
+    assert np.allclose(relative[0], np.eye(4), atol=1e-9)
+    assert np.allclose(geometry.chunk_relative(egomotion @ chunk), relative, atol=1e-9)
 
 
 def test_gravity_aligned_frame_from_a_pitched_opencv_camera():

@@ -394,7 +394,7 @@ def test_a_dataset_without_egox_features_fails_clearly(two_embodiment_dataset):
     stats = dataset_meta(two_embodiment_dataset).stats
     plain_stats = {key: value for key, value in stats.items() if "@" not in key}
     config.embodiments = ["xarm7"]
-    with pytest.raises(ValueError, match=r"no per-embodiment entries.*egox-convert"):
+    with pytest.raises(ValueError, match=r"no per-embodiment entries.*egox-validate --root DIR --repair"):
         MXTPlusPolicy(config, dataset_stats=plain_stats)
 
 
