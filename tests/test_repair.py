@@ -8,7 +8,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from lerobot_egox import layout
+from lerobot_egox.commands import lerobot_train_command
 from lerobot_egox.egox_meta import UNRECORDED_SOURCE
 from lerobot_egox.embodiments import embodiment_by_id
 from lerobot_egox.scripts.merge import main as merge_main
@@ -172,34 +172,21 @@ def test_egox_merge_accepts_stock_outputs(stock_outputs, tmp_path):
 
 
 @pytest.mark.slow
-def test_mxt_plus_trains_on_a_repaired_stock_split(stock_outputs, tmp_path):
-    """lerobot-train refuses the split as the stock tool leaves it (no per-embodiment statistics), and trains MXT+
-    on it after the one repair command."""
+def test_mxt_plus_trains_on_a_stock_split_as_it_is_and_after_the_repair(stock_outputs, tmp_path):
+    """lerobot-train trains MXT+ on the split as the stock tool leaves it (no per-embodiment statistics: the policy
+    derives them from the data), and on it after the repair command."""
     root = copy_of(stock_outputs["train"], tmp_path)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
-    bin_dir = Path(sys.executable).parent
 
     def train(out: str) -> subprocess.CompletedProcess:
-        command = [
-            str(bin_dir / "lerobot-train"),
-            "--policy.type=mxt_plus",
-            "--dataset.repo_id=local/train",
-            f"--dataset.root={root}",
-            "--policy.push_to_hub=false",
-            "--policy.device=cpu",
-            "--steps=2",
-            "--batch_size=2",
-            "--num_workers=0",
-            "--save_freq=2",
-            "--log_freq=1",
-            "--wandb.enable=false",
-            f"--output_dir={tmp_path / out}",
-        ]
+        command = lerobot_train_command(
+            root, tmp_path / out, ["--policy.type=mxt_plus"], 2, 2, repo_id="local/train", num_workers=0, log_freq=1
+        )
         return subprocess.run(command, capture_output=True, text=True, timeout=TRAIN_TIMEOUT_S, env=env)
 
-    refused = train("before")
-    assert refused.returncode != 0 and "per-embodiment statistics" in refused.stderr + refused.stdout
-    assert validate_main(["--root", str(root), "--repair"]) == 0
-    trained = train("after")
-    assert trained.returncode == 0, (trained.stdout + trained.stderr)[-4000:]
-    assert (tmp_path / "after" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    for out in ("as_is", "after"):
+        if out == "after":
+            assert validate_main(["--root", str(root), "--repair"]) == 0
+        trained = train(out)
+        assert trained.returncode == 0, (trained.stdout + trained.stderr)[-4000:]
+        assert (tmp_path / out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
