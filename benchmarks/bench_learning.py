@@ -1,7 +1,7 @@
 """Does a policy learn the task? Success rates of MXT+ and stock ACT trained for the same wall-clock budget.
 
 For each target (embodiment:task, ``id`` variant): collects expert demos with ``egox-collect`` (seeds from 0),
-trains each policy with the stock ``lerobot-train`` at batch 32 (2 workers, 1 torch thread) for a fixed
+trains each policy with the stock ``lerobot-train`` at batch 32 (2 workers, its fastest thread count) for a fixed
 wall-clock budget (checkpoints every ``--checkpoint-every`` steps; the run is stopped when the budget is spent),
 then evaluates ``--curve-points`` checkpoints spread over the run, the last included, with the stock
 ``lerobot-eval`` on seeds from 100,000 (never used for collection). ``--fit-check`` also evaluates the last
@@ -29,9 +29,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 BATCH_SIZE = 32
-# The fastest lerobot-train settings on a 2-core machine (docs/mxt_plus.md, "Workers and threads").
+# The fastest lerobot-train settings on a 2-core machine (docs/mxt_plus.md, "Workers and threads"): MXT+ spends
+# its workers decoding three video frames per sample and trains fastest on 1 torch thread; ACT reads one frame
+# and is bound by its ResNet18, measured at 1.0 s per step on 2 threads against 1.3 s on 1.
 NUM_WORKERS = 2
-TRAIN_ENV = {"OMP_NUM_THREADS": "1"}
+TORCH_THREADS = {"mxt_plus": 1, "mxt": 1, "act": 2}
 UNBOUNDED_STEPS = 10_000_000  # lerobot-train's --steps; the wall-clock budget stops the run first
 POLICY_ARGS = {
     "mxt_plus": ["--policy.type=mxt_plus"],
@@ -84,7 +86,11 @@ def _train(policy: str, data: Path, out: Path, minutes: float, checkpoint_every:
         stream.write("$ " + " ".join(command) + "\n")
         stream.flush()
         process = subprocess.Popen(
-            command, stdout=stream, stderr=subprocess.STDOUT, start_new_session=True, env=os.environ | TRAIN_ENV
+            command,
+            stdout=stream,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=os.environ | {"OMP_NUM_THREADS": str(TORCH_THREADS[policy])},
         )
         try:
             process.wait(timeout=minutes * 60)
