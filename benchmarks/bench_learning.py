@@ -61,8 +61,17 @@ def _collect(embodiment: str, task: str, demos: int, root: Path, log: Path) -> N
     run_command(command, log=log)
 
 
-def _train(policy: str, data: Path, out: Path, minutes: float, checkpoint_every: int, log: Path) -> dict:
-    """``lerobot-train`` until the wall-clock budget is spent; returns the run's record."""
+def _train(
+    policy: str,
+    extra_args: list[str],
+    data: Path,
+    out: Path,
+    minutes: float,
+    steps: int | None,
+    checkpoint_every: int,
+    log: Path,
+) -> dict:
+    """``lerobot-train`` until the wall-clock budget is spent or ``steps`` are done; returns the run's record."""
     from lerobot_egox.commands import lerobot_train_command
     from lerobot_egox.experiment.plans import TRAIN_SEED
 
@@ -73,8 +82,8 @@ def _train(policy: str, data: Path, out: Path, minutes: float, checkpoint_every:
     command = lerobot_train_command(
         data,
         out,
-        POLICY_ARGS[policy],
-        UNBOUNDED_STEPS,
+        POLICY_ARGS[policy] + extra_args,
+        steps or UNBOUNDED_STEPS,
         BATCH_SIZE,
         num_workers=NUM_WORKERS,
         save_freq=checkpoint_every,
@@ -94,15 +103,17 @@ def _train(policy: str, data: Path, out: Path, minutes: float, checkpoint_every:
         )
         try:
             process.wait(timeout=minutes * 60)
-            raise RuntimeError(f"lerobot-train ended before its budget (status {process.returncode}); see {log}")
+            if process.returncode != 0 or steps is None:
+                raise RuntimeError(f"lerobot-train ended before its budget (status {process.returncode}); see {log}")
         except subprocess.TimeoutExpired:
             os.killpg(process.pid, signal.SIGTERM)
             process.wait()
     # Checkpoint folders are named by step, zero-padded to the digits of --steps.
-    steps = sorted((p.name for p in (out / "checkpoints").iterdir() if p.name.isdigit()), key=int)
-    if not steps:
+    checkpoints = sorted((p.name for p in (out / "checkpoints").iterdir() if p.name.isdigit()), key=int)
+    if not checkpoints:
         raise RuntimeError(f"no checkpoint within {minutes} minutes; lower --checkpoint-every (see {log})")
-    record = {"policy": policy, "wall_s": time.monotonic() - start, "checkpoints": steps, "batch_size": BATCH_SIZE}
+    record = {"policy": policy, "extra_args": extra_args, "wall_s": time.monotonic() - start}
+    record |= {"checkpoints": checkpoints, "batch_size": BATCH_SIZE}
     record_path.write_text(json.dumps(record, indent=2))
     return record
 
@@ -136,6 +147,15 @@ def main() -> None:
     parser.add_argument("--policies", default="mxt_plus,act", help=f"comma-separated, of {sorted(POLICY_ARGS)}")
     parser.add_argument("--demos", type=int, default=50)
     parser.add_argument("--minutes", type=float, default=60.0, help="lerobot-train wall-clock budget per policy")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        help="stop lerobot-train at this step if the budget lasts (a --policy.lr_schedule=cosine reaches zero here)",
+    )
+    parser.add_argument(
+        "--extra-args", default="", help="space-separated lerobot-train flags added for every policy, e.g. overrides"
+    )
+    parser.add_argument("--label", default="", help="suffix of the run names, to tell runs with --extra-args apart")
     parser.add_argument("--checkpoint-every", type=int, default=500, help="steps")
     parser.add_argument("--curve-points", type=int, default=3, help="checkpoints evaluated per run")
     parser.add_argument("--eval-episodes", type=int, default=20)
@@ -154,9 +174,17 @@ def main() -> None:
         _collect(embodiment, task, args.demos, data, out / "logs" / f"collect_{data.name}.log")
         for policy in args.policies.split(","):
             name = f"{policy}_{data.name}_{args.minutes:g}min"
+            name += (f"_{args.steps}steps" if args.steps else "") + (f"_{args.label}" if args.label else "")
             train_dir = out / "train" / name
             record = _train(
-                policy, data, train_dir, args.minutes, args.checkpoint_every, out / "logs" / f"train_{name}.log"
+                policy,
+                args.extra_args.split(),
+                data,
+                train_dir,
+                args.minutes,
+                args.steps,
+                args.checkpoint_every,
+                out / "logs" / f"train_{name}.log",
             )
             evaluations = [(folder, EVAL_SEED) for folder in _spread(record["checkpoints"], args.curve_points)]
             if args.fit_check:
@@ -175,7 +203,8 @@ def main() -> None:
                     eval_dir,
                     out / "logs" / f"eval_{eval_dir.name}.log",
                 )
-                row = {"target": target, "policy": policy, "demos": args.demos, "minutes": args.minutes}
+                row = {"target": target, "policy": policy, "extra_args": args.extra_args, "demos": args.demos}
+                row |= {"minutes": args.minutes, "steps_limit": args.steps}
                 row |= {"step": step, "samples": step * BATCH_SIZE, "train_wall_s": record["wall_s"], **result}
                 row["eval_seeds"] = "collection" if seen else "held_out"
                 rows.append(row)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import EMBODIMENTS
@@ -64,6 +65,7 @@ DREAM_TARGETS = ("latent", "state")
 MISSING_MODALITY_MODES = ("mask", "placeholder")
 ACTION_FRAMES = ("absolute", "chunk_relative")
 ACTION_HEADS = ("l1", "flow")
+LR_SCHEDULES = ("constant", "cosine")
 EGOX_INPUTS = (layout.STATE_KEY, layout.STATE_MASK_KEY, layout.ACTION_MASK_KEY, layout.EMBODIMENT_ID_KEY)
 
 
@@ -192,6 +194,11 @@ class MXTPlusConfig(PreTrainedConfig):
     optimizer_weight_decay: float = 1e-4
     # Gradient-norm clip of the policy's training preset.
     optimizer_grad_clip_norm: float = 10.0
+    # Learning-rate schedule of the training preset: "constant", or "cosine" (linear warmup, then cosine annealing
+    # to zero at lerobot-train's --steps).
+    lr_schedule: str = "constant"
+    # Steps of linear warmup of the "cosine" schedule.
+    lr_warmup_steps: int = 500
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -212,6 +219,10 @@ class MXTPlusConfig(PreTrainedConfig):
             raise ValueError(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
         if self.flow_steps < 1:
             raise ValueError(f"flow_steps must be >= 1, got {self.flow_steps}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.lr_warmup_steps < 0:
+            raise ValueError(f"lr_warmup_steps must be >= 0, got {self.lr_warmup_steps}")
         if self.n_obs_steps != 1:
             raise ValueError(f"MXT+ uses one observation step; got n_obs_steps={self.n_obs_steps}")
         if self.image_augmentation not in IMAGE_AUGMENTATIONS:
@@ -261,7 +272,9 @@ class MXTPlusConfig(PreTrainedConfig):
             lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm
         )
 
-    def get_scheduler_preset(self) -> None:
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig | None:
+        if self.lr_schedule == "cosine":
+            return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.lr_warmup_steps)
         return None
 
     def validate_features(self) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+import torch
 from draccus.wrappers import docstring
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_policy_config
@@ -81,6 +82,24 @@ def test_optimizer_preset_follows_the_config():
     config = make_policy_config("mxt_plus", device="cpu", optimizer_lr=1e-4, optimizer_grad_clip_norm=3.0)
     preset = config.get_optimizer_preset()
     assert preset.lr == 1e-4 and preset.grad_clip_norm == 3.0
+
+
+def test_cosine_schedule_warms_up_then_anneals_to_zero_at_the_last_step():
+    config = make_policy_config("mxt_plus", device="cpu", lr_schedule="cosine", lr_warmup_steps=10)
+    parameter = torch.nn.Parameter(torch.zeros(1))
+    optimizer = config.get_optimizer_preset().build([parameter])
+    scheduler = config.get_scheduler_preset().build(optimizer, num_training_steps=100)
+    rates = []
+    for _ in range(100):
+        rates.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        scheduler.step()
+    assert rates[0] == 0.0 and rates[5] == pytest.approx(0.5 * config.optimizer_lr)
+    assert max(rates) == pytest.approx(config.optimizer_lr) and rates.index(max(rates)) == 10
+    assert rates[99] < 0.001 * config.optimizer_lr and rates == sorted(rates[:11]) + sorted(rates[11:], reverse=True)
+    assert make_policy_config("mxt_plus", device="cpu").get_scheduler_preset() is None
+    with pytest.raises(ValueError, match="lr_schedule"):
+        make_policy_config("mxt_plus", device="cpu", lr_schedule="linear")
 
 
 @pytest.mark.parametrize("config_class", [MXTPlusConfig, MXTConfig])
