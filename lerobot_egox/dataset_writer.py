@@ -66,10 +66,11 @@ def fill_vector(
     """Fill ``observation.state`` or ``action`` from an embodiment's slot values: ``(values, mask)`` float32, with
     masked entries 0. Raises :class:`EgoXDataError` naming the field for any slot or value that breaks the contract."""
     sizes = spec.slot_sizes(vector.key)
+    retargeted = {name: vector.slot(name).size for name in spec.retargeted_state_slots if name in vector.offsets}
     valid = valid or {}
     layout_slots = {slot.name for slot in vector.slots}
     for name in [*values, *valid]:
-        if name not in sizes:
+        if name not in sizes and name not in retargeted:
             reason = (
                 f"slot {name!r} is not filled by embodiment {spec.name!r} (it fills {sorted(sizes)})"
                 if name in layout_slots
@@ -85,9 +86,9 @@ def fill_vector(
         )
     out = np.zeros(vector.size, dtype=np.float32)
     mask = np.zeros(vector.size, dtype=np.float32)
-    for name, size in sizes.items():
+    for name, size in (sizes | retargeted).items():
         field = f"{vector.key}.{name}"
-        if values[name] is None:
+        if values.get(name) is None:
             continue
         slot = vector.slot(name)
         flat = _flatten_slot(slot.kind, values[name], size, spec, field, where)

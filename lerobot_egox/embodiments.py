@@ -25,6 +25,9 @@ class EmbodimentSpec:
     ``joint_names`` fill the first entries of the padded ``robot_joints`` slot, ``ee_joint_names`` those of
     ``ee_joints`` (hand or gripper joints, left side first for bimanual embodiments). ``keypoint_names`` are the
     EE link keypoints, in the EE frame, filling the first entries of each active side's keypoint slot.
+    ``retargeted_state_slots`` are state slots the embodiment does not have itself but a converter may fill by
+    retargeting onto another embodiment (a human's hands as a robot hand's ``ee_joints``): they are valid only
+    where the data says so, and not part of :meth:`slot_sizes` or the structural masks.
     """
 
     name: str
@@ -35,6 +38,7 @@ class EmbodimentSpec:
     ee_joint_names: tuple[str, ...] = ()
     body_pose_action: bool = False
     keypoint_action: bool = True
+    retargeted_state_slots: tuple[str, ...] = ()
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -84,6 +88,14 @@ class EmbodimentSpec:
             mask[start : start + size] = 1.0
         return mask
 
+    def fillable_mask(self, vector_key: str) -> np.ndarray:
+        """The structural mask plus every dimension of the retargeted state slots: what data may mark valid."""
+        mask = self.structural_mask(vector_key)
+        if vector_key == layout.STATE_KEY:
+            for slot in self.retargeted_state_slots:
+                mask[layout.STATE.offsets[slot]] = 1.0
+        return mask
+
     @cached_property
     def state_mask(self) -> np.ndarray:
         return self.structural_mask(layout.STATE_KEY)
@@ -128,6 +140,7 @@ EMBODIMENTS: dict[str, EmbodimentSpec] = {
             handedness=BIMANUAL,
             keypoint_names=_FINGERTIPS,
             body_pose_action=True,
+            retargeted_state_slots=("ee_joints",),
             description="Egocentric human: head-camera egomotion as body pose, tracked wrists and fingertips.",
         ),
         EmbodimentSpec(

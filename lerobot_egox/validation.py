@@ -714,7 +714,7 @@ def _check_rows(data: list[_DataFile], episode_embodiment: dict[int, int]) -> It
             mask = _columns(table, layout.MASK_KEYS[vector.key], vector.size)
             structural = np.ones_like(mask)
             for emb_id in np.unique(ids[ids >= 0]):
-                structural[ids == emb_id] = embodiment_by_id(emb_id).structural_mask(vector.key)
+                structural[ids == emb_id] = embodiment_by_id(emb_id).fillable_mask(vector.key)
             yield from _check_vector(vector.key, vector, values, mask, structural, episodes, frames, file)
 
 

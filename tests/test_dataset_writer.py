@@ -164,3 +164,46 @@ def test_discarded_episodes_are_not_written_or_counted(tmp_path):
 def test_too_small_video_frames_are_refused_up_front(tmp_path):
     with pytest.raises(ValueError, match="below 32 pixels"):
         EgoXDatasetWriter(tmp_path / "tiny", image_size=(16, 16))
+
+
+def human_frame(**overrides):
+    """A valid human frame: head egomotion, both wrists and their fingertips, and the same as action."""
+    tips = np.array(
+        [[-0.04, -0.02, 0.06], [0.07, -0.03, 0.05], [0.07, -0.01, 0.05], [0.07, 0.01, 0.05], [0.06, 0.03, 0.05]]
+    )
+    slots = {"body_pose": np.eye(4)}
+    for side in layout.SIDES:
+        slots |= {f"{side}_ee_pose": geometry.se3(np.eye(3), [0.4, 0.1, -0.2]), f"{side}_ee_keypoints": tips}
+    frame = {"embodiment": "human", "image": IMAGE, "task": "pick", "state": dict(slots), "action": dict(slots)}
+    frame.update(overrides)
+    return frame
+
+
+def test_a_human_frame_may_carry_retargeted_ee_joints_only_where_valid(tmp_path):
+    root = tmp_path / "human"
+    joints = np.zeros(layout.EE_JOINT_DIM)
+    joints[:16] = np.linspace(0.1, 1.6, 16)
+    valid = np.arange(layout.EE_JOINT_DIM) < 16
+    valid[3] = False  # one joint lost in this frame
+    with EgoXDatasetWriter(root, image_size=(32, 32)) as writer:
+        frame = human_frame()
+        writer.add_frame(
+            **frame | {"state": frame["state"] | {"ee_joints": joints}, "state_valid": {"ee_joints": valid}}
+        )
+        writer.add_frame(**human_frame())  # without retargeting: the slot stays masked
+        writer.save_episode()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/human", root=root)
+    slot = layout.STATE.offsets["ee_joints"]
+    first, second = dataset[0], dataset[1]
+    np.testing.assert_array_equal(first[layout.STATE_MASK_KEY][slot].numpy(), valid)
+    np.testing.assert_allclose(first[layout.STATE_KEY][slot].numpy(), np.where(valid, joints, 0.0), atol=1e-6)
+    assert not second[layout.STATE_MASK_KEY][slot].any() and int(first[layout.EMBODIMENT_ID_KEY]) == 0
+    frame = z1_frame()
+    with EgoXDatasetWriter(tmp_path / "z1", image_size=(32, 32)) as writer:
+        with pytest.raises(EgoXDataError, match="not filled by embodiment 'z1'") as err:
+            writer.add_frame(**frame | {"state": frame["state"] | {"ee_joints": joints}})
+        assert err.value.field == "observation.state.ee_joints"
+        writer.add_frame(**z1_frame())
+        writer.save_episode()

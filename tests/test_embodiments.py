@@ -61,3 +61,16 @@ def test_describe_is_json_friendly():
         description = json.loads(json.dumps(spec.describe()))
         assert description["id"] == spec.id
         assert sum(description["state_slots"].values()) == int(np.sum(spec.state_mask))
+
+
+def test_only_the_human_may_fill_retargeted_ee_joints():
+    ee_joints = layout.STATE.offsets["ee_joints"]
+    human = get_embodiment("human")
+    fillable = human.fillable_mask(layout.STATE_KEY)
+    assert fillable[ee_joints].all() and not human.state_mask[ee_joints].any()  # not structural: data decides
+    np.testing.assert_array_equal(np.delete(fillable, np.r_[ee_joints]), np.delete(human.state_mask, np.r_[ee_joints]))
+    np.testing.assert_array_equal(human.fillable_mask(layout.ACTION_KEY), human.action_mask)
+    assert "ee_joints" not in human.slot_sizes(layout.STATE_KEY)
+    for spec in EMBODIMENTS.values():
+        if spec.name != "human":
+            np.testing.assert_array_equal(spec.fillable_mask(layout.STATE_KEY), spec.state_mask)
