@@ -131,19 +131,26 @@ def load_egodex(path: str | Path, camera_convention: str = "opencv", fps: float 
 
 
 def source_episodes(
-    src: str | Path, image_size: tuple[int, int], confidence_threshold: float, camera_convention: str = "opencv"
+    src: str | Path,
+    image_size: tuple[int, int],
+    confidence_threshold: float,
+    camera_convention: str = "opencv",
+    retarget_hand: str | None = None,
 ) -> list[SourceEpisode]:
-    """The EgoDex files under ``src`` as conversion inputs, named by their path relative to ``src``."""
+    """The EgoDex files under ``src`` as conversion inputs, named by their path relative to ``src``; with
+    ``retarget_hand``, the fingertips are also retargeted to that robot's hand joints (``ee_joints``)."""
     src = Path(src)
     check_confidence_threshold(confidence_threshold)
     return [
         SourceEpisode(
             name=str(path.relative_to(src)),
-            frames=partial(_frames, path, image_size, confidence_threshold, camera_convention),
+            frames=partial(_frames, path, image_size, confidence_threshold, camera_convention, retarget_hand),
         )
         for path in find_episodes(src)
     ]
 
 
-def _frames(path: Path, image_size: tuple[int, int], threshold: float, camera_convention: str) -> Iterator[dict]:
-    return human_frames(load_egodex(path, camera_convention), image_size, threshold)
+def _frames(
+    path: Path, image_size: tuple[int, int], threshold: float, camera_convention: str, retarget_hand: str | None
+) -> Iterator[dict]:
+    return human_frames(load_egodex(path, camera_convention), image_size, threshold, retarget_hand)

@@ -11,7 +11,10 @@ npz/HDF5 format below, ...) is read into one and converted by :func:`human_frame
 - actions: the next EgoX frame's body pose, wrist pose (expressed in the current F_u) and fingertips;
   the last frame has no next frame, so its action is masked;
 - masks: a wrist is valid when its confidence reaches the threshold and it projects inside the image in front of
-  the camera; a fingertip additionally needs its own confidence and visibility.
+  the camera; a fingertip additionally needs its own confidence and visibility;
+- with ``retarget_hand`` (a robot of :data:`lerobot_egox.hand_retargeting.RETARGET_HANDS`): ``ee_joints``, the
+  fingertips retargeted to that robot's hand joints (:mod:`lerobot_egox.hand_retargeting`), valid where the
+  fingertips each joint moves are valid.
 
 Generic format (one file per episode, ``.npz`` or ``.hdf5``/``.h5``; arrays as datasets, scalars and strings as
 datasets or HDF5 attributes; ``N`` frames, world frame gravity aligned):
@@ -144,9 +147,13 @@ def _project_visible(
 
 
 def human_frames(
-    episode: HandTrackingEpisode, image_size: tuple[int, int], confidence_threshold: float
+    episode: HandTrackingEpisode,
+    image_size: tuple[int, int],
+    confidence_threshold: float,
+    retarget_hand: str | None = None,
 ) -> Iterator[dict]:
-    """Yield the ``EgoXDatasetWriter.add_frame`` arguments of one human episode, resampled to ``layout.FPS``."""
+    """Yield the ``EgoXDatasetWriter.add_frame`` arguments of one human episode, resampled to ``layout.FPS``; with
+    ``retarget_hand``, its ``ee_joints`` hold the fingertips retargeted to that robot's hand joints."""
     check_confidence_threshold(confidence_threshold)
     episode.check()
     num_video, video_h, video_w = video_info(episode.video)
@@ -193,9 +200,15 @@ def human_frames(
         wrist_ok[side] = ok[:, 0]
         tips_ok[side] = ok[:, 1:] & ok[:, :1]
 
+    if retarget_hand is not None:
+        from lerobot_egox.hand_retargeting import hand_retargeter
+
+        ee_joints, ee_joints_ok = hand_retargeter(retarget_hand).retarget_episode(tips, tips_ok)
     last = len(idx) - 1
     for k, image in enumerate(iter_frames(episode.video, idx, image_size)):
         state, state_valid = {"body_pose": body[k]}, {}
+        if retarget_hand is not None:
+            state["ee_joints"], state_valid["ee_joints"] = ee_joints[k], ee_joints_ok[k]
         action, action_valid = {"body_pose": body[k + 1] if k < last else None}, {}
         for side in layout.SIDES:
             for values, valid, t in ((state, state_valid, k), (action, action_valid, k + 1)):
@@ -318,9 +331,11 @@ def load_hand_tracking(path: str | Path) -> HandTrackingEpisode:
 GENERIC_SUFFIXES = (".npz", ".hdf5", ".h5")
 
 
-def source_episodes(src: str | Path, image_size: tuple[int, int], confidence_threshold: float) -> list[SourceEpisode]:
+def source_episodes(
+    src: str | Path, image_size: tuple[int, int], confidence_threshold: float, retarget_hand: str | None = None
+) -> list[SourceEpisode]:
     """Generic hand-tracking files (``src`` itself or every ``*.npz``/``*.hdf5``/``*.h5`` under it) as conversion
-    inputs, named by their path relative to ``src``."""
+    inputs, named by their path relative to ``src``; ``retarget_hand`` as in :func:`human_frames`."""
     src = Path(src)
     check_confidence_threshold(confidence_threshold)
     if src.is_dir():
@@ -330,10 +345,13 @@ def source_episodes(src: str | Path, image_size: tuple[int, int], confidence_thr
     else:
         raise FileNotFoundError(f"hand-tracking source {src} does not exist")
     return [
-        SourceEpisode(name=str(path.relative_to(base)), frames=partial(_frames, path, image_size, confidence_threshold))
+        SourceEpisode(
+            name=str(path.relative_to(base)),
+            frames=partial(_frames, path, image_size, confidence_threshold, retarget_hand),
+        )
         for path in paths
     ]
 
 
-def _frames(path: Path, image_size: tuple[int, int], threshold: float) -> Iterator[dict]:
-    return human_frames(load_hand_tracking(path), image_size, threshold)
+def _frames(path: Path, image_size: tuple[int, int], threshold: float, retarget_hand: str | None) -> Iterator[dict]:
+    return human_frames(load_hand_tracking(path), image_size, threshold, retarget_hand)

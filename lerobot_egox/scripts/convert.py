@@ -20,6 +20,7 @@ from lerobot_egox import layout
 from lerobot_egox.dataset_converters.run import DEFAULT_SHARD_EPISODES, SourceEpisode, convert, output_location
 from lerobot_egox.dataset_converters.source_checks import check_confidence_threshold
 from lerobot_egox.errors import EgoXDataError
+from lerobot_egox.hand_retargeting import RETARGET_HANDS, retarget_settings
 
 
 def _threshold(text: str) -> float:
@@ -74,6 +75,12 @@ def _parser() -> argparse.ArgumentParser:
         default=0.5,
         help="tracking confidence in [0, 1] below which data is masked",
     )
+    human.add_argument(
+        "--retarget_hand",
+        choices=RETARGET_HANDS,
+        default=None,
+        help="also store the fingertips retargeted to this robot's hand joints as ee_joints",
+    )
     sub = parser.add_subparsers(dest="converter", required=True)
     egodex = sub.add_parser("egodex", parents=[common, human], help="EgoDex HDF5 + MP4 tree")
     egodex.add_argument("--camera_convention", choices=("opencv", "opengl"), default="opencv")
@@ -91,14 +98,16 @@ def _episodes(args: argparse.Namespace, image_size: tuple[int, int]) -> tuple[li
         from lerobot_egox.dataset_converters import egodex
 
         settings = {"confidence_threshold": args.confidence_threshold, "camera_convention": args.camera_convention}
-        episodes = egodex.source_episodes(args.src, image_size, args.confidence_threshold, args.camera_convention)
-        return episodes, f"egodex:{args.src.absolute()}", settings
+        episodes = egodex.source_episodes(
+            args.src, image_size, args.confidence_threshold, args.camera_convention, args.retarget_hand
+        )
+        return episodes, f"egodex:{args.src.absolute()}", settings | retarget_settings(args.retarget_hand)
     if args.converter == "hand_tracking":
         from lerobot_egox.dataset_converters import hand_tracking
 
         settings = {"confidence_threshold": args.confidence_threshold}
-        episodes = hand_tracking.source_episodes(args.src, image_size, args.confidence_threshold)
-        return episodes, f"hand_tracking:{args.src.absolute()}", settings
+        episodes = hand_tracking.source_episodes(args.src, image_size, args.confidence_threshold, args.retarget_hand)
+        return episodes, f"hand_tracking:{args.src.absolute()}", settings | retarget_settings(args.retarget_hand)
     from lerobot_egox.dataset_converters import lerobot_robot
 
     episodes, settings = lerobot_robot.source_episodes(

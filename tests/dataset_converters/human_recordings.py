@@ -44,8 +44,12 @@ def wrist_position_fu(side: str, i: int) -> np.ndarray:
     return WRIST_FU[side] + np.array([0.002 * i, 0.0, 0.001 * i])
 
 
-def scene(num_frames: int = NUM_FRAMES) -> dict:
-    """World-frame arrays (y up) of the known scene: camera (OpenCV axes), wrists, fingertips, F_u rotations."""
+def scene(num_frames: int = NUM_FRAMES, tips_wrist: np.ndarray | dict[str, np.ndarray] = TIPS_WRIST) -> dict:
+    """World-frame arrays (y up) of the known scene: camera (OpenCV axes), wrists, fingertips, F_u rotations.
+    ``tips_wrist`` are the fingertips in the wrist frame, (5, 3) for every frame or (num_frames, 5, 3), or a dict
+    of those by side."""
+    per_side = tips_wrist if isinstance(tips_wrist, dict) else {"left": tips_wrist, "right": tips_wrist}
+    per_side = {side: np.broadcast_to(tips, (num_frames, 5, 3)) for side, tips in per_side.items()}
     camera, fu, wrists, tips = [], [], {"left": [], "right": []}, {"left": [], "right": []}
     for i in range(num_frames):
         origin = np.array([STEP_X * i, 1.6, 0.0])
@@ -66,7 +70,7 @@ def scene(num_frames: int = NUM_FRAMES) -> dict:
             w[:3, :3] = r_world_fu @ wrist_rotation_fu(i)
             w[:3, 3] = origin + r_world_fu @ wrist_position_fu(side, i)
             wrists[side].append(w)
-            tips[side].append(w[:3, :3] @ TIPS_WRIST.T + w[:3, 3:4])
+            tips[side].append(w[:3, :3] @ per_side[side][i].T + w[:3, 3:4])
     return {
         "camera": np.array(camera),
         "r_world_fu": np.array(fu),
@@ -109,11 +113,12 @@ def write_egodex_episode(
     with_confidences: bool = True,
     description: str | bytes = b"put the cup on the saucer",
     corrupt: dict | None = None,
+    tips_wrist: np.ndarray | dict[str, np.ndarray] = TIPS_WRIST,
 ) -> Path:
-    """Write ``<directory>/<index>.hdf5`` + ``.mp4`` of the known scene; ``corrupt`` maps a dataset path to a
-    function modifying its array (or to None to drop it)."""
+    """Write ``<directory>/<index>.hdf5`` + ``.mp4`` of the known scene (fingertips ``tips_wrist`` as in
+    :func:`scene`); ``corrupt`` maps a dataset path to a function modifying its array (or to None to drop it)."""
     directory.mkdir(parents=True, exist_ok=True)
-    data = scene(num_frames)
+    data = scene(num_frames, tips_wrist)
     arrays = {"transforms/camera": data["camera"], "camera/intrinsic": INTRINSICS}
     for side in ("left", "right"):
         arrays[f"transforms/{side}Hand"] = data["wrists"][side]

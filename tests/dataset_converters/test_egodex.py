@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,9 @@ from lerobot_egox import geometry, layout
 from lerobot_egox.dataset_converters.egodex import load_egodex, source_episodes, task_description
 from lerobot_egox.dataset_converters.hand_tracking import human_frames
 from lerobot_egox.dataset_converters.run import convert
+from lerobot_egox.embodiments import get_embodiment
 from lerobot_egox.errors import EgoXDataError
+from lerobot_egox.hand_retargeting import SideRetargeter, retarget_settings
 from lerobot_egox.validation import validate_dataset
 
 
@@ -147,3 +150,56 @@ def test_egodex_tree_converts_to_a_valid_dataset(egodex_tree: Path, tmp_path: Pa
     item = dataset[3]
     assert item[layout.IMAGE_KEY].shape == (3, 32, 40)
     assert int(item[layout.EMBODIMENT_ID_KEY]) == 0
+
+
+def _known_hand_angles(num_frames: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """G1 hand angles (N, 6) closing smoothly from the open posture, and per side the human fingertips (N, 5, 3,
+    wrist frame) that retarget to them (the left and right hands are mirror images)."""
+    end = np.array([0.9, 0.4, 1.1, 1.0, 0.9, 0.8])
+    s = 0.5 - 0.5 * np.cos(np.pi * np.linspace(0.0, 1.0, num_frames))[:, None]
+    angles, tips = None, {}
+    for side in layout.SIDES:
+        hand = SideRetargeter("g1", side)
+        angles = hand.rest + (end - hand.rest) * s
+        tips[side] = np.zeros((num_frames, 5, 3))
+        tips[side][:, hand.fingertips] = hand.alignment.invert(np.array([hand.keypoints_at(q) for q in angles]))
+    return angles, tips
+
+
+def test_retargeted_hand_joints_recover_known_angles_and_follow_the_masks(tmp_path: Path):
+    known, tips = _known_hand_angles(40)
+    path = write_egodex_episode(tmp_path / "task", tips_wrist=tips)
+    frames = list(human_frames(load_egodex(path), (32, 40), 0.5, retarget_hand="g1"))
+    names = get_embodiment("g1").ee_joint_names
+    right_index = names.index("right_index")
+    for k, frame in enumerate(frames):
+        i = 2 * k  # the source frame
+        values, valid = frame["state"]["ee_joints"], frame["state_valid"]["ee_joints"]
+        assert values.shape == valid.shape == (layout.EE_JOINT_DIM,)
+        assert not valid[len(names) :].any()
+        assert valid[:6].all() == (i not in LEFT_OUT_OF_VIEW) and valid[:6].any() == (i not in LEFT_OUT_OF_VIEW)
+        expected_right = np.full(6, i not in RIGHT_LOW_CONFIDENCE)
+        expected_right[right_index - 6] &= i not in INDEX_TIP_LOW_CONFIDENCE  # the index tip only
+        np.testing.assert_array_equal(valid[6:12], expected_right)
+        # The known angles come back, through F_u, resampling and HDF5's float32, wherever the hand is valid.
+        for side, dims in (("left", slice(0, 6)), ("right", slice(6, 12))):
+            ok = valid[dims]
+            np.testing.assert_allclose(values[dims][ok], known[i][ok], atol=0.05, err_msg=f"{side} frame {k}")
+    without = next(iter(human_frames(load_egodex(path), (32, 40), 0.5)))
+    assert "ee_joints" not in without["state"]
+
+
+def test_retargeted_egodex_tree_is_a_valid_human_dataset(egodex_tree: Path, tmp_path: Path):
+    episodes = source_episodes(egodex_tree, (32, 40), 0.5, retarget_hand="xarm7")
+    settings = retarget_settings("xarm7")
+    convert(episodes, tmp_path / "out", source="egodex", settings=settings, image_size=(32, 40), progress=False)
+    assert validate_dataset(tmp_path / "out") == []
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/out", root=tmp_path / "out")
+    slot = layout.STATE.offsets["ee_joints"]
+    masks = np.stack([dataset[i][layout.STATE_MASK_KEY][slot].numpy() for i in range(len(dataset))])
+    assert {int(dataset[i][layout.EMBODIMENT_ID_KEY]) for i in range(len(dataset))} == {0}
+    assert masks[:, :16].any() and not masks[:, 16:].any()  # the 16 LEAP joints, nothing beyond
+    meta = json.loads((tmp_path / "out" / layout.EGOX_META_FILE).read_text())
+    assert meta["sources"][0]["settings"]["retarget_ee_joint_names"] == list(get_embodiment("xarm7").ee_joint_names)

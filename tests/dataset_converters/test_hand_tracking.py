@@ -23,6 +23,7 @@ from lerobot_egox.dataset_converters.hand_tracking import (
     source_episodes,
 )
 from lerobot_egox.dataset_converters.run import convert
+from lerobot_egox.embodiments import get_embodiment
 from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.validation import validate_dataset
 
@@ -91,4 +92,20 @@ def test_directory_of_generic_files_converts(tmp_path: Path):
     episodes = source_episodes(src, SIZE, 0.5)
     assert [e.name for e in episodes] == ["a.npz", "b.npz"]
     convert(episodes, tmp_path / "out", source="generic", settings={}, image_size=SIZE, progress=False)
+    assert validate_dataset(tmp_path / "out") == []
+
+
+def test_generic_files_retarget_to_a_robot_hand(tmp_path: Path):
+    """Frames 5-7 of the generic file lose the index tips (EgoX frame 3): only the index joints are masked."""
+    frames = list(human_frames(load_hand_tracking(write_npz(tmp_path / "ep.npz")), SIZE, 0.5, retarget_hand="xarm7"))
+    names = get_embodiment("xarm7").ee_joint_names
+    index = [i for i, name in enumerate(names) if name.startswith("index_")]
+    for k, frame in enumerate(frames):
+        valid = frame["state_valid"]["ee_joints"]
+        assert np.all(np.isfinite(frame["state"]["ee_joints"]))
+        assert not valid[len(names) :].any()
+        np.testing.assert_array_equal(valid[index], k != 3)
+        assert valid[[i for i in range(len(names)) if i not in index]].all()
+    episodes = source_episodes(tmp_path, SIZE, 0.5, retarget_hand="xarm7")
+    convert(episodes, tmp_path / "out", source="hand_tracking", settings={}, image_size=SIZE, progress=False)
     assert validate_dataset(tmp_path / "out") == []

@@ -78,3 +78,18 @@ def test_converted_human_data_merges_with_robot_data(two_embodiment_dataset: Pat
     assert validate_dataset(merged) == []
     meta = json.loads((merged / layout.EGOX_META_FILE).read_text())
     assert set(meta["embodiments"]) == {"human", "xarm7", "g1"}
+
+
+def test_retarget_hand_flag(tmp_path: Path, capsys: pytest.CaptureFixture):
+    write_egodex_episode(tmp_path / "src" / "cup", 0)
+    out = tmp_path / "out"
+    args = ["egodex", "--src", str(tmp_path / "src"), "--root", str(out), "--image_size", *SIZE, "--no_progress"]
+    assert main([*args, "--retarget_hand=xarm7"]) == 0
+    assert validate_dataset(out) == []
+    settings = json.loads((out / layout.EGOX_META_FILE).read_text())["sources"][0]["settings"]
+    assert settings["retarget_hand"] == "xarm7" and len(settings["retarget_ee_joint_names"]) == 16
+    with pytest.raises(SystemExit) as exit_info:
+        main([*args[:4], "--root", str(tmp_path / "other"), "--retarget_hand=z1"])
+    assert exit_info.value.code == 2
+    assert "invalid choice: 'z1'" in capsys.readouterr().err
+    assert not (tmp_path / "other").exists()
