@@ -80,8 +80,8 @@ def test_coupled_joints_follow_their_leaders(sides):
 
 
 @pytest.mark.parametrize("key", HANDS)
-def test_unreachable_fingertips_stay_inside_the_joint_limits(sides, key):
-    hand = sides[key]
+def test_unreachable_fingertips_stay_inside_the_joint_limits(key):
+    hand = SideRetargeter(*key, cutoff=None)  # the solver's own bounds, not the smoothing's final clip
     far = 5.0 * _human_fingertips(hand, _trajectory(hand, 1))  # five times too far: beyond any joint range
     angles, _ = hand.retarget(far, np.ones((NUM_FRAMES, 5), bool))
     assert np.all(np.isfinite(angles))
