@@ -89,7 +89,7 @@ def test_retarget_hand_flag(tmp_path: Path, capsys: pytest.CaptureFixture):
     settings = json.loads((out / layout.EGOX_META_FILE).read_text())["sources"][0]["settings"]
     assert settings["retarget_hand"] == "xarm7" and len(settings["retarget_ee_joint_names"]) == 16
     with pytest.raises(SystemExit) as exit_info:
-        main([*args[:4], "--root", str(tmp_path / "other"), "--retarget_hand=z1"])
+        main([*args[:3], "--root", str(tmp_path / "other"), "--retarget_hand=z1"])
     assert exit_info.value.code == 2
     assert "invalid choice: 'z1'" in capsys.readouterr().err
     assert not (tmp_path / "other").exists()
