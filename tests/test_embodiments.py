@@ -76,3 +76,16 @@ def test_add_embodiment_takes_the_next_free_id_and_refuses_taken_ones(monkeypatc
     spec = EmbodimentSpec("arm", 6, "right", keypoint_names=())
     embodiments.add_embodiment(spec)
     assert embodiments.get_embodiment("arm") is spec and embodiments.embodiment_by_id(6) is spec
+
+
+def test_only_the_human_may_fill_retargeted_ee_joints():
+    ee_joints = layout.STATE.offsets["ee_joints"]
+    human = get_embodiment("human")
+    fillable = human.fillable_mask(layout.STATE_KEY)
+    assert fillable[ee_joints].all() and not human.state_mask[ee_joints].any()  # not structural: data decides
+    np.testing.assert_array_equal(np.delete(fillable, np.r_[ee_joints]), np.delete(human.state_mask, np.r_[ee_joints]))
+    np.testing.assert_array_equal(human.fillable_mask(layout.ACTION_KEY), human.action_mask)
+    assert "ee_joints" not in human.slot_sizes(layout.STATE_KEY)
+    for spec in EMBODIMENTS.values():
+        if spec.name != "human":
+            np.testing.assert_array_equal(spec.fillable_mask(layout.STATE_KEY), spec.state_mask)

@@ -21,8 +21,9 @@ from lerobot_egox import layout
 from lerobot_egox.dataset_converters.hand_tracking import (
     CAMERA_FORWARD,
     HandTrackingEpisode,
-    add_confidence_threshold,
+    add_human_source_arguments,
     human_frames,
+    human_source_settings,
 )
 from lerobot_egox.dataset_converters.run import SourceEpisode
 from lerobot_egox.dataset_converters.source_checks import (
@@ -138,26 +139,33 @@ def load_egodex(path: str | Path, camera_convention: str = "opencv", fps: float 
 
 
 def source_episodes(
-    src: str | Path, image_size: tuple[int, int], confidence_threshold: float, camera_convention: str = "opencv"
+    src: str | Path,
+    image_size: tuple[int, int],
+    confidence_threshold: float,
+    camera_convention: str = "opencv",
+    retarget_hand: str | None = None,
 ) -> list[SourceEpisode]:
-    """The EgoDex files under ``src`` as conversion inputs, named by their path relative to ``src``."""
+    """The EgoDex files under ``src`` as conversion inputs, named by their path relative to ``src``; with
+    ``retarget_hand``, the fingertips are also retargeted to that robot's hand joints (``ee_joints``)."""
     src = Path(src)
     check_confidence_threshold(confidence_threshold)
     return [
         SourceEpisode(
             name=str(path.relative_to(src)),
-            frames=partial(_frames, path, image_size, confidence_threshold, camera_convention),
+            frames=partial(_frames, path, image_size, confidence_threshold, camera_convention, retarget_hand),
         )
         for path in find_episodes(src)
     ]
 
 
-def _frames(path: Path, image_size: tuple[int, int], threshold: float, camera_convention: str) -> Iterator[dict]:
-    return human_frames(load_egodex(path, camera_convention), image_size, threshold)
+def _frames(
+    path: Path, image_size: tuple[int, int], threshold: float, camera_convention: str, retarget_hand: str | None
+) -> Iterator[dict]:
+    return human_frames(load_egodex(path, camera_convention), image_size, threshold, retarget_hand)
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_confidence_threshold(parser)
+    add_human_source_arguments(parser)
     parser.add_argument(
         "--camera_convention",
         choices=sorted(CAMERA_FORWARD),
@@ -167,9 +175,10 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _read(args: argparse.Namespace, image_size: tuple[int, int]) -> SourceRead:
-    episodes = source_episodes(args.src, image_size, args.confidence_threshold, args.camera_convention)
-    settings = {"confidence_threshold": args.confidence_threshold, "camera_convention": args.camera_convention}
-    return SourceRead(episodes, settings)
+    episodes = source_episodes(
+        args.src, image_size, args.confidence_threshold, args.camera_convention, args.retarget_hand
+    )
+    return SourceRead(episodes, human_source_settings(args) | {"camera_convention": args.camera_convention})
 
 
 register_source(ConverterSource(name="egodex", help="EgoDex HDF5 + MP4 tree", add_arguments=_add_arguments, read=_read))

@@ -11,7 +11,10 @@ npz/HDF5 format below, ...) is read into one and converted by :func:`human_frame
 - actions: the next EgoX frame's body pose, wrist pose (expressed in the current F_u) and fingertips;
   the last frame has no next frame, so its action is masked;
 - masks: a wrist is valid when its confidence reaches the threshold and it projects inside the image in front of
-  the camera; a fingertip additionally needs its own confidence and visibility.
+  the camera; a fingertip additionally needs its own confidence and visibility;
+- with ``retarget_hand`` (a robot of :data:`lerobot_egox.hand_retargeting.RETARGET_HANDS`): ``ee_joints``, the
+  fingertips retargeted to that robot's hand joints (:mod:`lerobot_egox.hand_retargeting`), valid where the
+  fingertips each joint moves are valid.
 
 Generic format (one file per episode, ``.npz`` or ``.hdf5``/``.h5``; arrays as datasets, scalars and strings as
 datasets or HDF5 attributes; ``N`` frames, world frame gravity aligned):
@@ -52,6 +55,7 @@ from lerobot_egox.dataset_converters.source_checks import (
 from lerobot_egox.dataset_converters.sources import ConverterSource, SourceRead, register_source
 from lerobot_egox.dataset_converters.video import VIDEO_FIELD, iter_frames, video_info
 from lerobot_egox.errors import EgoXDataError
+from lerobot_egox.hand_retargeting import RETARGET_HANDS, hand_retargeter, retarget_settings
 
 EMBODIMENT = "human"
 KEYPOINTS_21 = (
@@ -147,9 +151,13 @@ def _project_visible(
 
 
 def human_frames(
-    episode: HandTrackingEpisode, image_size: tuple[int, int], confidence_threshold: float
+    episode: HandTrackingEpisode,
+    image_size: tuple[int, int],
+    confidence_threshold: float,
+    retarget_hand: str | None = None,
 ) -> Iterator[dict]:
-    """Yield the ``EgoXDatasetWriter.add_frame`` arguments of one human episode, resampled to ``layout.FPS``."""
+    """Yield the ``EgoXDatasetWriter.add_frame`` arguments of one human episode, resampled to ``layout.FPS``; with
+    ``retarget_hand``, its ``ee_joints`` hold the fingertips retargeted to that robot's hand joints."""
     check_confidence_threshold(confidence_threshold)
     episode.check()
     num_video, video_h, video_w = video_info(episode.video)
@@ -196,9 +204,13 @@ def human_frames(
         wrist_ok[side] = ok[:, 0]
         tips_ok[side] = ok[:, 1:] & ok[:, :1]
 
+    if retarget_hand is not None:
+        ee_joints, ee_joints_ok = hand_retargeter(retarget_hand).retarget_episode(tips, tips_ok)
     last = len(idx) - 1
     for k, image in enumerate(iter_frames(episode.video, idx, image_size)):
         state, state_valid = {"body_pose": body[k]}, {}
+        if retarget_hand is not None:
+            state["ee_joints"], state_valid["ee_joints"] = ee_joints[k], ee_joints_ok[k]
         action, action_valid = {"body_pose": body[k + 1] if k < last else None}, {}
         for side in layout.SIDES:
             for values, valid, t in ((state, state_valid, k), (action, action_valid, k + 1)):
@@ -321,9 +333,11 @@ def load_hand_tracking(path: str | Path) -> HandTrackingEpisode:
 GENERIC_SUFFIXES = (".npz", ".hdf5", ".h5")
 
 
-def source_episodes(src: str | Path, image_size: tuple[int, int], confidence_threshold: float) -> list[SourceEpisode]:
+def source_episodes(
+    src: str | Path, image_size: tuple[int, int], confidence_threshold: float, retarget_hand: str | None = None
+) -> list[SourceEpisode]:
     """Generic hand-tracking files (``src`` itself or every ``*.npz``/``*.hdf5``/``*.h5`` under it) as conversion
-    inputs, named by their path relative to ``src``."""
+    inputs, named by their path relative to ``src``; ``retarget_hand`` as in :func:`human_frames`."""
     src = Path(src)
     check_confidence_threshold(confidence_threshold)
     if src.is_dir():
@@ -333,13 +347,16 @@ def source_episodes(src: str | Path, image_size: tuple[int, int], confidence_thr
     else:
         raise FileNotFoundError(f"hand-tracking source {src} does not exist")
     return [
-        SourceEpisode(name=str(path.relative_to(base)), frames=partial(_frames, path, image_size, confidence_threshold))
+        SourceEpisode(
+            name=str(path.relative_to(base)),
+            frames=partial(_frames, path, image_size, confidence_threshold, retarget_hand),
+        )
         for path in paths
     ]
 
 
-def _frames(path: Path, image_size: tuple[int, int], threshold: float) -> Iterator[dict]:
-    return human_frames(load_hand_tracking(path), image_size, threshold)
+def _frames(path: Path, image_size: tuple[int, int], threshold: float, retarget_hand: str | None) -> Iterator[dict]:
+    return human_frames(load_hand_tracking(path), image_size, threshold, retarget_hand)
 
 
 def _confidence_threshold(text: str) -> float:
@@ -349,26 +366,37 @@ def _confidence_threshold(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{err} ({text!r})") from None
 
 
-def add_confidence_threshold(parser: argparse.ArgumentParser) -> None:
-    """The ``--confidence_threshold`` flag of every human source."""
+def add_human_source_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags every human source shares: ``--confidence_threshold`` and ``--retarget_hand``."""
     parser.add_argument(
         "--confidence_threshold",
         type=_confidence_threshold,
         default=DEFAULT_CONFIDENCE_THRESHOLD,
         help="tracking confidence in [0, 1] below which data is masked",
     )
+    parser.add_argument(
+        "--retarget_hand",
+        choices=RETARGET_HANDS,
+        default=None,
+        help="also store the fingertips retargeted to this robot's hand joints as ee_joints",
+    )
+
+
+def human_source_settings(args: argparse.Namespace) -> dict:
+    """What a human source's shared flags record in ``meta/egox.json``."""
+    return {"confidence_threshold": args.confidence_threshold} | retarget_settings(args.retarget_hand)
 
 
 def _read(args: argparse.Namespace, image_size: tuple[int, int]) -> SourceRead:
-    episodes = source_episodes(args.src, image_size, args.confidence_threshold)
-    return SourceRead(episodes, {"confidence_threshold": args.confidence_threshold})
+    episodes = source_episodes(args.src, image_size, args.confidence_threshold, args.retarget_hand)
+    return SourceRead(episodes, human_source_settings(args))
 
 
 register_source(
     ConverterSource(
         name="hand_tracking",
         help="generic hand-tracking npz/HDF5 + MP4 episodes",
-        add_arguments=add_confidence_threshold,
+        add_arguments=add_human_source_arguments,
         read=_read,
     )
 )
