@@ -6,9 +6,10 @@ that a training or an evaluation is always launched the same way.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 LOG_TAIL_LINES = 30
@@ -104,20 +105,26 @@ def lerobot_eval_command(
     return command
 
 
-def run_command(command: Sequence[str], *, log: Path | None = None, cwd: Path | None = None) -> None:
-    """Run ``command``; its output goes to the terminal, or to ``log`` (appended) when given.
+def run_command(
+    command: Sequence[str], *, log: Path | None = None, cwd: Path | None = None, env: Mapping[str, str] | None = None
+) -> None:
+    """Run ``command``; its output goes to the terminal, or to ``log`` (appended) when given. ``env`` adds to (or
+    overrides) this process's environment variables.
 
     Raises :class:`CommandError` on a non-zero exit, with the last lines of the log when there is one.
     """
+    environment = None if env is None else os.environ | dict(env)
     if log is None:
         print("\n$ " + " ".join(command), flush=True)
-        status = subprocess.run(command, cwd=cwd).returncode
+        status = subprocess.run(command, cwd=cwd, env=environment).returncode
     else:
         log.parent.mkdir(parents=True, exist_ok=True)
         with log.open("a") as stream:
             stream.write("$ " + " ".join(command) + "\n")
             stream.flush()
-            status = subprocess.run(command, cwd=cwd, stdout=stream, stderr=subprocess.STDOUT).returncode
+            status = subprocess.run(
+                command, cwd=cwd, env=environment, stdout=stream, stderr=subprocess.STDOUT
+            ).returncode
     if status != 0:
         message = f"{Path(command[0]).name} exited with status {status}"
         if log is not None:

@@ -129,6 +129,7 @@ class Plan:
     mxt_args: tuple[str, ...] = ()
     act_args: tuple[str, ...] = ()
     finetune_args: tuple[str, ...] = ()
+    torch_threads: dict[str, int] = field(default_factory=dict)  # lerobot-train's OMP_NUM_THREADS by policy type
     step_s: dict[str, float] = field(default_factory=dict)  # seconds per training step by policy type
     policy_step_s: float = 0.0  # seconds of policy inference per env step in evaluation
     cost_source: str = ""
@@ -152,6 +153,11 @@ class Plan:
         """Upper bound of an egox-collect run: every episode at full length, at the measured frames/s."""
         frames = demos * self.episode_steps(task, evaluation=False)
         return PROCESS_START_S + frames / COLLECT_FRAMES_PER_S[(embodiment, task)]
+
+    def train_env(self, policy_type: str) -> dict[str, str]:
+        """Environment variables of a ``lerobot-train`` run of ``policy_type`` (its torch threads, if set)."""
+        threads = self.torch_threads.get(policy_type)
+        return {} if threads is None else {"OMP_NUM_THREADS": str(threads)}
 
     def train_estimate_s(self, policy_type: str, steps: int) -> float:
         return PROCESS_START_S + steps * self.step_s[policy_type]
@@ -198,8 +204,9 @@ PLANS: dict[str, Plan] = {
     "cpu": Plan(
         name="cpu",
         description=(
-            "the three Fig. 4 Scoop targets and two Sort targets with one shared pretraining, sized for about "
-            "10 hours on a 2-core CPU; every stage under two hours"
+            "the three Fig. 4 Scoop targets and two Sort targets with one shared pretraining, 50 target demos and "
+            "batch 32 as in the learning benchmark (docs/mxt_plus.md, Learning), sized for at most 12 hours on a "
+            "2-core CPU; every stage under two hours"
         ),
         targets=(
             Target("xarm7", "scoop"),
@@ -208,24 +215,27 @@ PLANS: dict[str, Plan] = {
             Target("r1lite", "sort"),
             Target("g1", "sort"),
         ),
-        target_demos=20,
-        pretrain_demos=20,
-        pretrain_steps=6000,
+        target_demos=50,
+        pretrain_demos=16,
+        pretrain_steps=8000,
         target_steps=3000,
         finetune_steps=3000,
-        batch_size=8,
-        num_workers=1,
-        checkpoint_every=1000,
+        batch_size=32,
+        num_workers=2,
+        checkpoint_every=2000,
         eval_episodes=10,
+        eval_batch_size=2,
         act_args=(*ACT_ARGS, "--policy.dim_model=256", "--policy.dim_feedforward=1024"),
-        # MXT+ and MXT: update step plus loading at batch 8, small preset, 96x96 (docs/mxt_plus.md, 31.5 and 45.0
-        # samples/s); ACT at dim 256 / feedforward 1024 (19 M parameters): the docs' 1.5 s of the 52 M default ACT
-        # scaled by parameter count, not measured
-        step_s={"act": 0.55, "mxt_plus": 0.254, "mxt": 0.178},
+        # The fastest lerobot-train settings on 2 cores (benchmarks/bench_learning.py): MXT+/MXT on 1 torch thread
+        # with 2 DataLoader workers, ACT (bound by its ResNet18) on 2.
+        torch_threads={"mxt_plus": 1, "mxt": 1, "act": 2},
+        # Batch 32: MXT+ 160 samples/s (0.2 s per step) and ACT 1.0 s per step measured with those settings on the
+        # idle machine (2026-12-16); MXT scaled from MXT+ by their ratio at batch 8 (docs/mxt_plus.md, 45.0 / 31.5)
+        step_s={"act": 1.0, "mxt_plus": 0.2, "mxt": 0.14},
         policy_step_s=0.004,  # a 12 ms chunk every 10 env steps (docs/mxt_plus.md), ACT 39 ms at its chunk of 100
         cost_source=(
-            "collection and env speeds from docs/simulation.md, MXT+/MXT step costs from docs/mxt_plus.md "
-            "(bench_policies.py, 2-core CPU), ACT scaled from its default size by parameter count"
+            "collection and env speeds from docs/simulation.md, training step costs of lerobot-train at batch 32 "
+            "measured on the idle 2-core CPU (MXT scaled from MXT+)"
         ),
     ),
     "paper": Plan(

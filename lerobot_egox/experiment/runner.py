@@ -72,7 +72,7 @@ def run_stage(stage: Stage, root: Path) -> float:
     folder.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
     try:
-        run_command(command, log=folder / LOG_NAME, cwd=root)
+        run_command(command, log=folder / LOG_NAME, cwd=root, env=stage.env)
     except CommandError as error:
         raise CommandError(f"stage {stage.name} failed ({folder}): {error}") from error
     seconds = time.monotonic() - start
@@ -81,6 +81,7 @@ def run_stage(stage: Stage, root: Path) -> float:
         "key": stage.key,
         "command": [Path(stage.command[0]).name, *stage.command[1:]],
         "inputs": list(stage.inputs),
+        "env": stage.env,
         "seconds": round(seconds, 1),
         "estimate_s": round(stage.estimate_s, 1),
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),

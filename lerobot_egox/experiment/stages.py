@@ -25,6 +25,7 @@ from lerobot_egox.experiment.plans import (
 
 KEY_LENGTH = 10  # hex digits of the key in a stage's folder name
 OUTPUT_NAMES = {"collect": "data", "merge": "data", "train": "train", "eval": "eval"}
+STAGE_KINDS = tuple(OUTPUT_NAMES)
 CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 OUTPUT_PLACEHOLDER = "<output>"
 
@@ -41,6 +42,8 @@ class Stage:
     directory: str
     estimate_s: float
     info: dict = field(default_factory=dict, hash=False, compare=False)
+    # Environment variables of the command (speed settings such as OMP_NUM_THREADS, not part of the key).
+    env: dict[str, str] = field(default_factory=dict, hash=False, compare=False)
 
     @property
     def output(self) -> str:
@@ -65,13 +68,17 @@ class _Graph:
     def __init__(self) -> None:
         self.stages: dict[str, Stage] = {}
 
-    def add(self, kind, name, build_command, inputs: list[Stage], estimate_s: float, **info) -> Stage:
+    def add(
+        self, kind, name, build_command, inputs: list[Stage], estimate_s: float, env: dict | None = None, **info
+    ) -> Stage:
         input_keys = [stage.key for stage in inputs]
         key = stage_key(kind, build_command(OUTPUT_PLACEHOLDER), input_keys)
         slug = name.split("/", 1)[1].replace("/", "_")
         directory = f"{kind}/{slug}-{key[:KEY_LENGTH]}"
         command = build_command(f"{directory}/{OUTPUT_NAMES[kind]}")
-        stage = Stage(name, kind, tuple(command), tuple(s.name for s in inputs), key, directory, estimate_s, info)
+        stage = Stage(
+            name, kind, tuple(command), tuple(s.name for s in inputs), key, directory, estimate_s, info, env or {}
+        )
         known = self.stages.get(name)
         if known is not None and known.key != key:
             raise ValueError(f"two different stages named {name}")
@@ -135,7 +142,8 @@ def build_stages(plan: Plan) -> list[Stage]:
             )
 
         estimate = plan.train_estimate_s(policy_type, steps)
-        return graph.add("train", name, command, [dataset, *inputs], estimate, steps=steps, **info)
+        env = plan.train_env(policy_type)
+        return graph.add("train", name, command, [dataset, *inputs], estimate, env, steps=steps, **info)
 
     def pretraining(holdout: tuple[Target, ...]) -> dict[str, Stage]:
         held = {(t.embodiment, t.task) for t in holdout}

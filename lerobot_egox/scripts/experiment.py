@@ -29,7 +29,7 @@ from lerobot_egox.experiment.plans import (
 )
 from lerobot_egox.experiment.results import collect_rows, write_results
 from lerobot_egox.experiment.runner import DONE, describe, run_stages, stage_status
-from lerobot_egox.experiment.stages import Stage, build_stages
+from lerobot_egox.experiment.stages import STAGE_KINDS, Stage, build_stages
 from lerobot_egox.scripts.flags import add_flag
 
 
@@ -95,6 +95,11 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="start no stage that would end past this budget",
     )
+    parser.add_argument(
+        "--only",
+        default=None,
+        help=f"comma-separated stage kinds to run (of {', '.join(STAGE_KINDS)}), e.g. collect: the data first",
+    )
     add_flag(parser, "--no_progress", deprecated="--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
 
@@ -105,15 +110,21 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as error:
             parser.error(str(error))
     stages = build_stages(plan)
+    selected = stages
+    if args.only:
+        kinds = args.only.split(",")
+        if set(kinds) - set(STAGE_KINDS):
+            parser.error(f"--only takes stage kinds of {list(STAGE_KINDS)}, got {args.only!r}")
+        selected = [stage for stage in stages if stage.kind in kinds]
     root = args.out.absolute()
     if args.dry_run:
-        print(describe(stages, root))
+        print(describe(selected, root))
         print(f"costs: {plan.cost_source}")
         return 0
     root.mkdir(parents=True, exist_ok=True)
     write_plan_record(plan, stages, root)
     try:
-        run_stages(stages, root, max_hours=args.max_hours, progress=not args.no_progress)
+        run_stages(selected, root, max_hours=args.max_hours, progress=not args.no_progress)
     except CommandError as error:
         print(f"egox-experiment: {error}", file=sys.stderr)
         return 1

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import sys
 
@@ -31,3 +32,13 @@ def test_a_record_with_another_key_is_not_done(tmp_path):
     record.write_text(json.dumps({**json.loads(record.read_text()), "key": "f" * 64}))
     assert stage_status(stage, tmp_path) == PENDING
     assert run_stages([stage], tmp_path, progress=False) == [stage]  # the folder is emptied and the stage runs again
+
+
+def test_a_stage_runs_with_its_environment_variables(tmp_path):
+    directory = "train/threads-cccccccccc"
+    code = f"import os, pathlib; pathlib.Path('{directory}/train').mkdir(); print(os.environ['OMP_NUM_THREADS'])"
+    stage = Stage("train/threads", "train", (sys.executable, "-c", code), (), "c" * 64, directory, 1.0, {}, {})
+    threaded = dataclasses.replace(stage, env={"OMP_NUM_THREADS": "7"})
+    run_stages([threaded], tmp_path, progress=False)
+    assert (tmp_path / directory / "log.txt").read_text().splitlines()[-1] == "7"
+    assert json.loads((tmp_path / directory / "stage.json").read_text())["env"] == {"OMP_NUM_THREADS": "7"}

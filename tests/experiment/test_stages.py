@@ -55,6 +55,14 @@ def test_mxt_ablation_only_for_the_fig4_scoop_targets(plan_name, n_targets):
     assert {s.info["variant"] for s in evals} == {"id", "ood"}
 
 
+def test_cpu_plan_trains_each_policy_on_its_fastest_thread_count():
+    stages = by_name(build_stages(PLANS["cpu"]))
+    assert stages["train/act/z1_scoop"].env == {"OMP_NUM_THREADS": "2"}
+    assert stages["train/mxt_plus_scratch/z1_scoop"].env == {"OMP_NUM_THREADS": "1"}
+    assert stages["pretrain/mxt"].env == {"OMP_NUM_THREADS": "1"}
+    assert all(not s.env for s in stages.values() if s.kind != "train")
+
+
 def test_act_baseline_uses_stock_act_with_mxt_chunk():
     stages = by_name(build_stages(PLANS["cpu"]))
     act = stages["train/act/z1_scoop"].command

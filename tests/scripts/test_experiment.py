@@ -11,6 +11,7 @@ from lerobot_egox.commands import CommandError, console_script
 from lerobot_egox.experiment.plans import PLANS
 from lerobot_egox.experiment.runner import PENDING, RESUMABLE, run_stage, run_stages, stage_command, stage_status
 from lerobot_egox.experiment.stages import Stage, build_stages
+from lerobot_egox.scripts import experiment
 from lerobot_egox.scripts.experiment import main
 
 STOCK_TOOLS = {"egox-collect", "egox-merge", "lerobot-train", "lerobot-eval"}
@@ -112,3 +113,16 @@ def test_a_failing_stage_names_itself_and_its_log_and_records_nothing(tmp_path):
     with pytest.raises(CommandError, match=r"(?s)stage collect/bad failed .*log.txt.*invalid choice: 'nobody'"):
         run_stage(stage, tmp_path)
     assert not (tmp_path / stage.directory / "stage.json").exists()
+
+
+def test_only_runs_the_stages_of_the_kinds_asked_for(tmp_path, monkeypatch, capsys):
+    ran = []
+    monkeypatch.setattr(experiment, "run_stages", lambda stages, root, **_: ran.extend(stages))
+    assert main(["--plan", "smoke", "--out", str(tmp_path), "--only", "collect,merge", "--no_progress"]) == 0
+    stages = build_stages(PLANS["smoke"])
+    assert ran == [s for s in stages if s.kind in ("collect", "merge")] and ran
+    assert main(["--plan", "smoke", "--out", str(tmp_path), "--only", "collect", "--dry_run"]) == 0
+    listed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("pending")]
+    assert len(listed) == sum(s.kind == "collect" for s in stages)
+    with pytest.raises(SystemExit):
+        main(["--plan", "smoke", "--out", str(tmp_path), "--only", "training"])
