@@ -153,7 +153,9 @@ def main() -> None:
         help="stop lerobot-train at this step if the budget lasts (a --policy.lr_schedule=cosine reaches zero here)",
     )
     parser.add_argument(
-        "--extra-args", default="", help="space-separated lerobot-train flags added for every policy, e.g. overrides"
+        "--extra-args",
+        default="",
+        help='space-separated lerobot-train flags added for every policy (pass as --extra-args="--policy.x=1 ...")',
     )
     parser.add_argument("--label", default="", help="suffix of the run names, to tell runs with --extra-args apart")
     parser.add_argument("--checkpoint-every", type=int, default=500, help="steps")
