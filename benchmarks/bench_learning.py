@@ -29,11 +29,6 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 BATCH_SIZE = 32
-# The fastest lerobot-train settings on a 2-core machine (docs/mxt_plus.md, "Workers and threads"): MXT+ spends
-# its workers decoding three video frames per sample and trains fastest on 1 torch thread; ACT reads one frame
-# and is bound by its ResNet18, measured at 1.0 s per step on 2 threads against 1.3 s on 1.
-NUM_WORKERS = 2
-TORCH_THREADS = {"mxt_plus": 1, "mxt": 1, "act": 2}
 UNBOUNDED_STEPS = 10_000_000  # lerobot-train's --steps; the wall-clock budget stops the run first
 POLICY_ARGS = {
     "mxt_plus": ["--policy.type=mxt_plus"],
@@ -72,7 +67,7 @@ def _train(
     log: Path,
 ) -> dict:
     """``lerobot-train`` until the wall-clock budget is spent or ``steps`` are done; returns the run's record."""
-    from lerobot_egox.commands import lerobot_train_command
+    from lerobot_egox.commands import CPU_NUM_WORKERS, cpu_train_env, lerobot_train_command
     from lerobot_egox.experiment.plans import TRAIN_SEED
 
     record_path = out.parent / f"{out.name}.json"
@@ -85,7 +80,7 @@ def _train(
         POLICY_ARGS[policy] + extra_args,
         steps or UNBOUNDED_STEPS,
         BATCH_SIZE,
-        num_workers=NUM_WORKERS,
+        num_workers=CPU_NUM_WORKERS,
         save_freq=checkpoint_every,
         seed=TRAIN_SEED,
     )
@@ -99,7 +94,7 @@ def _train(
             stdout=stream,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            env=os.environ | {"OMP_NUM_THREADS": str(TORCH_THREADS[policy])},
+            env=os.environ | cpu_train_env(policy),
         )
         try:
             process.wait(timeout=minutes * 60)

@@ -13,6 +13,17 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 LOG_TAIL_LINES = 30
+# The fastest lerobot-train settings on a 2-core CPU (docs/mxt_plus.md, "Workers and threads"): 2 DataLoader
+# workers; MXT+/MXT on 1 torch thread (their workers decode three video frames per sample), stock ACT, bound by
+# its ResNet18 and reading one frame, on 2 (1.0 s per step at batch 32 against 1.3 s on 1, measured 2026-12-16).
+CPU_NUM_WORKERS = 2
+CPU_TORCH_THREADS: dict[str, int] = {"mxt_plus": 1, "mxt": 1, "act": 2}
+
+
+def cpu_train_env(policy_type: str) -> dict[str, str]:
+    """Environment variables of a CPU ``lerobot-train`` run of ``policy_type``: its fastest torch thread count."""
+    threads = CPU_TORCH_THREADS.get(policy_type)
+    return {} if threads is None else {"OMP_NUM_THREADS": str(threads)}
 
 
 class CommandError(RuntimeError):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from lerobot_egox.commands import CPU_NUM_WORKERS, cpu_train_env
 from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, SIMULATED, TASK_NAMES
 
 # The paper's Fig. 4 (embodiment dreaming ablation) evaluates MXT against MXT+ on Scoop for these embodiments.
@@ -129,7 +130,7 @@ class Plan:
     mxt_args: tuple[str, ...] = ()
     act_args: tuple[str, ...] = ()
     finetune_args: tuple[str, ...] = ()
-    torch_threads: dict[str, int] = field(default_factory=dict)  # lerobot-train's OMP_NUM_THREADS by policy type
+    cpu_threads: bool = False  # lerobot-train on each policy's fastest torch thread count (commands.cpu_train_env)
     step_s: dict[str, float] = field(default_factory=dict)  # seconds per training step by policy type
     policy_step_s: float = 0.0  # seconds of policy inference per env step in evaluation
     cost_source: str = ""
@@ -155,9 +156,8 @@ class Plan:
         return PROCESS_START_S + frames / COLLECT_FRAMES_PER_S[(embodiment, task)]
 
     def train_env(self, policy_type: str) -> dict[str, str]:
-        """Environment variables of a ``lerobot-train`` run of ``policy_type`` (its torch threads, if set)."""
-        threads = self.torch_threads.get(policy_type)
-        return {} if threads is None else {"OMP_NUM_THREADS": str(threads)}
+        """Environment variables of a ``lerobot-train`` run of ``policy_type``."""
+        return cpu_train_env(policy_type) if self.cpu_threads else {}
 
     def train_estimate_s(self, policy_type: str, steps: int) -> float:
         return PROCESS_START_S + steps * self.step_s[policy_type]
@@ -221,14 +221,12 @@ PLANS: dict[str, Plan] = {
         target_steps=3000,
         finetune_steps=3000,
         batch_size=32,
-        num_workers=2,
+        num_workers=CPU_NUM_WORKERS,
+        cpu_threads=True,
         checkpoint_every=2000,
         eval_episodes=10,
         eval_batch_size=2,
         act_args=(*ACT_ARGS, "--policy.dim_model=256", "--policy.dim_feedforward=1024"),
-        # The fastest lerobot-train settings on 2 cores (benchmarks/bench_learning.py): MXT+/MXT on 1 torch thread
-        # with 2 DataLoader workers, ACT (bound by its ResNet18) on 2.
-        torch_threads={"mxt_plus": 1, "mxt": 1, "act": 2},
         # Batch 32: MXT+ 160 samples/s (0.2 s per step) and ACT 1.0 s per step measured with those settings on the
         # idle machine (2026-12-16); MXT scaled from MXT+ by their ratio at batch 8 (docs/mxt_plus.md, 45.0 / 31.5)
         step_s={"act": 1.0, "mxt_plus": 0.2, "mxt": 0.14},

@@ -5,7 +5,9 @@
 3. train MXT+ on them with ``lerobot-train --policy.type=mxt_plus``,
 4. evaluate the checkpoint in the same task with ``lerobot-eval --env.type=egox``.
 
-The defaults finish in minutes on a 2-core CPU; the success rate of so short a training run is expected to be low.
+The defaults (Z1 Scoop, 25 demonstrations, 3,000 steps at batch 32 with a cosine learning-rate schedule, 10
+evaluation episodes) take about 20 minutes on a 2-core CPU; docs/mxt_plus.md ("The demo") gives their measured
+success rate.
 """
 
 from __future__ import annotations
@@ -15,20 +17,29 @@ import shutil
 import sys
 from pathlib import Path
 
-from lerobot_egox.commands import lerobot_eval_command, lerobot_train_command, run_command
+from lerobot_egox.commands import (
+    CPU_NUM_WORKERS,
+    cpu_train_env,
+    lerobot_eval_command,
+    lerobot_train_command,
+    run_command,
+)
 from lerobot_egox.experiment.plans import EVAL_SEED
 from lerobot_egox.experiment.results import eval_summary
 from lerobot_egox.scripts import collect, validate, viz
+
+EVAL_BATCH_SIZE = 2  # environments lerobot-eval steps at once, one per core
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="egox-demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", type=Path, default=Path("outputs/demo"), help="folder for every output")
-    parser.add_argument("--embodiment", default="xarm7")
-    parser.add_argument("--task", default="sort")
-    parser.add_argument("--episodes", type=int, default=6, help="expert demonstrations to record")
-    parser.add_argument("--steps", type=int, default=300, help="lerobot-train optimisation steps")
-    parser.add_argument("--eval_episodes", type=int, default=2)
+    parser.add_argument("--embodiment", default="z1")
+    parser.add_argument("--task", default="scoop")
+    parser.add_argument("--episodes", type=int, default=25, help="expert demonstrations to record")
+    parser.add_argument("--steps", type=int, default=3000, help="lerobot-train optimisation steps")
+    parser.add_argument("--batch_size", type=int, default=32, help="lerobot-train batch size")
+    parser.add_argument("--eval_episodes", type=int, default=10)
     args = parser.parse_args(argv)
 
     root = args.root.absolute()
@@ -56,16 +67,24 @@ def main(argv: list[str] | None = None) -> int:
     train_dir = root / "train" / f"mxt_plus_{name}"
     if not train_dir.exists():
         print(f"[3/4] training MXT+ for {args.steps} steps with lerobot-train", flush=True)
-        run_command(
-            lerobot_train_command(data, train_dir, ["--policy.type=mxt_plus"], args.steps, batch_size=16, num_workers=1)
+        policy_args = ["--policy.type=mxt_plus", "--policy.lr_schedule=cosine"]
+        command = lerobot_train_command(
+            data, train_dir, policy_args, args.steps, args.batch_size, num_workers=CPU_NUM_WORKERS
         )
+        run_command(command, env=cpu_train_env("mxt_plus"))
     eval_dir = root / "eval" / f"mxt_plus_{name}"
     print("[4/4] evaluating with lerobot-eval", flush=True)
     shutil.rmtree(eval_dir, ignore_errors=True)  # lerobot-eval refuses an existing output dir
     policy_path = train_dir / "checkpoints" / "last" / "pretrained_model"
     run_command(
         lerobot_eval_command(
-            policy_path, eval_dir, args.embodiment, args.task, n_episodes=args.eval_episodes, seed=EVAL_SEED
+            policy_path,
+            eval_dir,
+            args.embodiment,
+            args.task,
+            n_episodes=args.eval_episodes,
+            batch_size=EVAL_BATCH_SIZE,
+            seed=EVAL_SEED,
         )
     )
     summary, videos = eval_summary(eval_dir / "eval_info.json")
