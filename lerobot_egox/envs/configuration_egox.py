@@ -10,7 +10,8 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_egox import layout
-from lerobot_egox.envs.registration import EMBODIMENT_NAMES, SIMULATED, TASK_NAMES, VARIANTS, gym_id
+from lerobot_egox.envs import registration
+from lerobot_egox.envs.registration import SIMULATED, VARIANTS, gym_id
 
 
 def task_group_name(embodiment: str, task: str, variant: str) -> str:
@@ -66,8 +67,8 @@ class EgoXEnvConfig(EnvConfig):
 
     def __post_init__(self) -> None:
         for what, value, known in (
-            ("embodiment", self.embodiment, EMBODIMENT_NAMES),
-            ("task", self.task, TASK_NAMES),
+            ("embodiment", self.embodiment, tuple(registration.EMBODIMENTS)),
+            ("task", self.task, tuple(registration.TASKS)),
             ("variant", self.variant, VARIANTS),
         ):
             if value not in known:

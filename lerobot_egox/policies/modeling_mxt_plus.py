@@ -52,6 +52,7 @@ from lerobot_egox.policies.configuration_mxt_plus import (
 )
 from lerobot_egox.policies.flow_head import FlowMatchingExpert
 from lerobot_egox.policies.model_card import policy_model_card
+from lerobot_egox.policies.token_group import TokenGroup
 from lerobot_egox.statistics import embodiment_stats, embodiments_in_stats, frame_count, valid_stats
 
 IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
@@ -565,18 +566,16 @@ class MXTPlusPolicy(PreTrainedPolicy):
 
     # ----- model --------------------------------------------------------------------------------------------------
 
-    def _tokenize(self, name: str, images: Tensor, state: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """Tokens (n, T, d) and their presence (n, T) bool for one embodiment's rows (normalised, masked state)."""
+    def _tokenize(self, name: str, images: Tensor, state: Tensor, mask: Tensor) -> TokenGroup:
+        """The tokens (n, T, d) of one embodiment's rows (normalised, masked state) with their presence."""
         mods = self.embodiment_modules[name]
-        n, k = images.shape[0], self.n_tokens_per_slot
+        n, k, d = images.shape[0], self.n_tokens_per_slot, self.config.dim_model
         image_map = mods.image_encoder(images)
-        tokens = [mods.image_aggregator(mods.image_encoder.tokens(image_map))]
-        present = [torch.ones(n, tokens[0].shape[1], dtype=torch.bool, device=images.device)]
+        groups = [TokenGroup.of(mods.image_aggregator(mods.image_encoder.tokens(image_map)))]
         sources: dict[str, tuple[Tensor, Tensor | None]] = {DREAM_IMAGE_SOURCE: (image_map, None)}
         for slot in layout.STATE.slots:
             if slot.name not in mods.state_slots:
-                tokens.append(images.new_zeros(n, k, self.config.dim_model))
-                present.append(torch.zeros(n, k, dtype=torch.bool, device=images.device))
+                groups.append(TokenGroup.absent(n, k, d, like=images))
                 continue
             values, valid = _slot(state, mask, slot.name, mods.state_slots[slot.name])
             any_valid = valid.any(-1)
@@ -584,19 +583,17 @@ class MXTPlusPolicy(PreTrainedPolicy):
             padding = ~valid & any_valid.unsqueeze(-1)
             feats = mods.state_encoders[slot.name](values)
             sources[slot.name] = (feats, valid)
-            tokens.append(mods.state_aggregators[slot.name](feats, padding))
-            present.append(any_valid.unsqueeze(-1).expand(n, k))
+            groups.append(TokenGroup.of(mods.state_aggregators[slot.name](feats, padding), any_valid))
         if self.config.embodiment_token:
             if mods.embodiment_tokenizer is None:
-                tokens.append(images.new_zeros(n, 1, self.config.dim_model))
-                present.append(torch.zeros(n, 1, dtype=torch.bool, device=images.device))
+                groups.append(TokenGroup.absent(n, 1, d, like=images))
             else:
                 latent = mods.embodiment_tokenizer(sources)
-                tokens.append(mods.embodiment_token_norm(latent).unsqueeze(1))
-                present.append(torch.ones(n, 1, dtype=torch.bool, device=images.device))
-        return torch.cat(tokens, 1), torch.cat(present, 1)
+                groups.append(TokenGroup.of(mods.embodiment_token_norm(latent).unsqueeze(1)))
+        return TokenGroup.concatenate(groups)
 
-    def _trunk(self, tokens: Tensor, present: Tensor) -> Tensor:
+    def _trunk(self, group: TokenGroup) -> Tensor:
+        tokens, present = group.tokens, group.present
         if self.placeholders is not None:
             tokens = torch.where(present.unsqueeze(-1), tokens, self.placeholders.to(tokens.dtype))
             padding = torch.zeros_like(present)
@@ -623,20 +620,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
     def _encode_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, list[tuple[str, Tensor | None]]]:
         """Trunk output (B, n_output_tokens, d) for a possibly mixed batch, and the embodiment groups."""
         groups = self._groups(batch)
-        outputs = []
-        for name, rows in groups:
-            tokens, present = self._tokenize(name, *self._normalised_inputs(name, batch, rows))
-            outputs.append((rows, tokens, present))
-        if len(outputs) == 1:
-            tokens, present = outputs[0][1], outputs[0][2]
-        else:
-            batch_size = batch[layout.STATE_KEY].shape[0]
-            tokens = outputs[0][1].new_zeros(batch_size, *outputs[0][1].shape[1:])
-            present = outputs[0][2].new_zeros(batch_size, outputs[0][2].shape[1])
-            for rows, tok, pres in outputs:
-                tokens = tokens.index_copy(0, rows, tok)
-                present = present.index_copy(0, rows, pres)
-        return self._trunk(tokens, present), groups
+        parts = [(rows, self._tokenize(name, *self._normalised_inputs(name, batch, rows))) for name, rows in groups]
+        return self._trunk(TokenGroup.merge_rows(parts, batch[layout.STATE_KEY].shape[0])), groups
 
     def _predict(self, name: str, hidden: Tensor) -> Tensor:
         """Normalised action chunk (n, chunk, 57) from one embodiment's trunk output; dims it lacks are 0."""

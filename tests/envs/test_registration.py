@@ -17,6 +17,7 @@ import pytest
 from lerobot_egox import embodiments
 from lerobot_egox.embodiments import RIGHT, EmbodimentSpec, add_embodiment, next_free_id
 from lerobot_egox.envs import registration
+from lerobot_egox.envs.configuration_egox import EgoXEnvConfig
 from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.experts import make_expert
 from lerobot_egox.envs.experts.base import PRE_GRASP, UP, Expert
@@ -195,6 +196,9 @@ def test_a_new_embodiment_and_task_run_in_the_env_with_their_expert_and_in_egox_
     argv = ["--embodiment=tiny_arm", "--task=tiny_lift", "--episodes=2", f"--root={root}", "--image_size", "32", "32"]
     assert collect.main(argv) == 0
     assert validate_dataset(root) == []
+    assert EgoXEnvConfig(embodiment="tiny_arm", task="tiny_lift").gym_id == registration.gym_id(
+        "tiny_arm", "tiny_lift", "id"
+    )
 
 
 def test_mjcf_names_are_checked_when_an_embodiment_is_registered(scratch_registry):

@@ -596,7 +596,8 @@ def test_masked_state_dimensions_act_as_if_physically_removed(policy, batch):
     logits, the MXT bug), even though masked values are zeroed before encoding."""
     (images, state, mask), keep = _masked_xarm_inputs(policy, batch)
     mods = policy.embodiment_modules["xarm7"]
-    tokens, present = policy._tokenize("xarm7", images, state, mask)
+    group = policy._tokenize("xarm7", images, state, mask)
+    tokens, present = group.tokens, group.present
     slot_index = [s.name for s in layout.STATE.slots].index("right_ee_pose")
     start = policy.config.n_image_tokens + slot_index * policy.n_tokens_per_slot
     got = tokens[:, start : start + policy.n_tokens_per_slot]
@@ -611,9 +612,10 @@ def test_absent_tokens_act_as_if_physically_removed_from_the_trunk(policy, batch
     """The trunk output with absent tokens masked equals the trunk run on the present tokens only (each with its
     own position embedding): red if the encoder's or decoder's padding mask is dropped or made a float."""
     (images, state, mask), _ = _masked_xarm_inputs(policy, batch)
-    tokens, present = policy._tokenize("xarm7", images, state, mask)
+    group = policy._tokenize("xarm7", images, state, mask)
+    tokens, present = group.tokens, group.present
     assert not present.all(), "the masked ee_joints slot and the slots xArm7 lacks must be absent"
-    hidden = policy._trunk(tokens, present)
+    hidden = policy._trunk(group)
     trunk = policy.trunk
     for row in range(tokens.shape[0]):
         keep = present[row]
