@@ -102,7 +102,7 @@ def split_episodes(n_episodes: int, val_episodes: int, fractions: Sequence[float
         )
     subsets: dict[float, list[int]] = {}
     for fraction in sorted(fractions):
-        # ceil(f x pool), forgiving float error (0.1 x 30 is 3.0000000000000004): 3 episodes, not 4
+        # ceil(f x pool), forgiving float error (0.28 x 25 is 7.000000000000001): 7 episodes, not 8
         episodes = list(range(max(1, math.ceil(fraction * pool - 1e-9))))
         same = [f for f, other in subsets.items() if other == episodes]
         if same:

@@ -47,7 +47,7 @@ def test_subset_sizes_and_refusals():
     split = bench_scaling.split_episodes(45, 5, [0.125, 0.25, 0.5, 1])
     assert {f: len(e) for f, e in split.subsets.items()} == {0.125: 5, 0.25: 10, 0.5: 20, 1: 40}
     assert split.held_out == list(range(40, 45))
-    assert len(bench_scaling.split_episodes(35, 5, [0.1]).subsets[0.1]) == 3  # 0.1 x 30 is not 4 episodes
+    assert len(bench_scaling.split_episodes(30, 5, [0.28]).subsets[0.28]) == 7  # 0.28 x 25 is 7.000000000000001
     with pytest.raises(ValueError, match=r"fractions 0\.1 and 0\.125 both train on 1 of 8 episodes"):
         bench_scaling.split_episodes(10, 2, [0.1, 0.125])
     with pytest.raises(ValueError, match="--val-episodes 5 of 5 episodes"):
