@@ -299,6 +299,7 @@ def _experiment_points(run_dir: Path, demos: int, out: Path) -> tuple[list[dict]
             f"{plan_path}: held-out demo seeds {HELDOUT_SEED}-{last_seed} must lie between the run's collection "
             f"seeds {seeds['collect']} and its evaluation seeds {seeds['eval']}; lower --heldout-demos"
         )
+    (out / "experiment").mkdir(parents=True, exist_ok=True)
     points = []
     for number, row in enumerate(rows):
         checkpoint = run_dir / row["checkpoint"]
@@ -312,7 +313,8 @@ def _experiment_points(run_dir: Path, demos: int, out: Path) -> tuple[list[dict]
         if not demo_root.exists():  # egox-collect publishes a dataset atomically
             command = [console_script("egox-collect"), f"--embodiment={row['embodiment']}", f"--task={row['task']}"]
             command += [f"--variant={row['variant']}", f"--episodes={demos}", f"--seed={HELDOUT_SEED}"]
-            command += [f"--root={demo_root}", "--image_size", *map(str, plan["image_size"])]
+            command += [f"--max_attempts={COLLECT_ATTEMPTS_PER_DEMO * demos}", f"--root={demo_root}"]
+            command += ["--image_size", *map(str, plan["image_size"])]
             command += [f"--max_steps={plan['collect_max_steps']}"] if plan["collect_max_steps"] else []
             command += ["--keep_failed"] if plan["keep_failed"] else []
             run_command(command, log=out / "logs" / f"collect_{demo_root.name}.log")
@@ -320,7 +322,7 @@ def _experiment_points(run_dir: Path, demos: int, out: Path) -> tuple[list[dict]
             out / "experiment" / "losses.json",
             f"{row['checkpoint']} on {demo_root.name}",
             lambda checkpoint=checkpoint, demo_root=demo_root: offline_action_loss(
-                checkpoint, demo_root, list(range(demos)), num_workers=CPU_NUM_WORKERS
+                checkpoint, demo_root, num_workers=CPU_NUM_WORKERS
             ),
         )
         point = {key: row[key] for key in ("embodiment", "task", "variant", "method", "success_rate", "n_episodes")}
@@ -331,7 +333,7 @@ def _experiment_points(run_dir: Path, demos: int, out: Path) -> tuple[list[dict]
             f"{target:<18} {row['method']:<20} {row['success_rate']:>8.2f} {loss['loss']:>10.5f}  {loss['loss_type']}",
             flush=True,
         )
-    demos_record = {"seeds": [HELDOUT_SEED, last_seed], "per_target": demos, "collection": plan_path.as_posix()}
+    demos_record = {"seeds": [HELDOUT_SEED, last_seed], "per_target": demos, "settings_from": plan_path.as_posix()}
     return points, demos_record
 
 
@@ -436,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
-    import lerobot_egox  # noqa: F401  (registers mxt_plus and mxt)
+    from lerobot_egox.commands import CommandError
 
     data, out = args.data.absolute(), args.out.absolute()
     repo_id = args.repo_id or f"local/{data.name}"
@@ -454,7 +456,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     held_frames = sum(lengths[e] for e in split.held_out)
     print(f"held out: episodes {split.held_out} ({held_frames} frames) of {data}")
     print(f"{'fraction':>8} {'episodes':>8} {'frames':>8} {'step':>7} {'held-out loss':>12}  checkpoint")
-    rows = _scaling_points(data, repo_id, split, lengths, args, out)
+    try:
+        rows = _scaling_points(data, repo_id, split, lengths, args, out)
+    except CommandError as error:
+        raise SystemExit(str(error)) from None
 
     finals = [r for r in rows if r["final"]]
     result = {**settings, "fractions": fractions, "repo_id": repo_id, "held_out_episodes": split.held_out}
@@ -474,7 +479,10 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     if args.experiment:
         print(f"\n{'target':<18} {'method':<20} {'success':>8} {'loss':>10}  loss type")
-        points, demos = _experiment_points(args.experiment.absolute(), args.heldout_demos, out)
+        try:
+            points, demos = _experiment_points(args.experiment.absolute(), args.heldout_demos, out)
+        except CommandError as error:
+            raise SystemExit(str(error)) from None
         correlations = correlations_by_loss_type(points)
         experiment = {"run": str(args.experiment.absolute()), "held_out_demos": demos, "points": points}
         experiment["correlations"] = correlations

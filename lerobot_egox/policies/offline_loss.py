@@ -74,24 +74,25 @@ def _load_policy(checkpoint_dir: Path, device: str):
     return policy, preprocessor
 
 
-def _held_out_dataset(policy, dataset_root: Path, episodes: Sequence[int], repo_id: str | None):
+def _held_out_dataset(policy, dataset_root: Path, episodes: Sequence[int] | None, repo_id: str | None):
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     repo_id = repo_id or f"local/{dataset_root.name}"
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
+    episodes = list(range(meta.total_episodes)) if episodes is None else list(episodes)
     wrong = sorted({e for e in episodes if not 0 <= e < meta.total_episodes})
     if not episodes or wrong or len(set(episodes)) != len(episodes):
         raise ValueError(
-            f"{dataset_root}: held-out episodes {list(episodes)} must be distinct indices of its "
+            f"{dataset_root}: held-out episodes {episodes} must be distinct indices of its "
             f"{meta.total_episodes} episodes (0 .. {meta.total_episodes - 1})"
             + (f"; not there: {wrong}" if wrong else "")
         )
     return LeRobotDataset(
         repo_id,
         root=dataset_root,
-        episodes=list(episodes),
+        episodes=episodes,
         delta_timestamps=resolve_delta_timestamps(policy.config, meta),
         return_uint8=True,
     )
@@ -100,15 +101,15 @@ def _held_out_dataset(policy, dataset_root: Path, episodes: Sequence[int], repo_
 def offline_action_loss(
     checkpoint_dir: str | Path,
     dataset_root: str | Path,
-    episodes: Sequence[int],
+    episodes: Sequence[int] | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     *,
     repo_id: str | None = None,
     device: str = "cpu",
     num_workers: int = 0,
 ) -> dict:
-    """The mean action loss of the saved policy at ``checkpoint_dir`` on ``episodes`` of the dataset at
-    ``dataset_root``, every frame of them one sample, as the policy's ``forward`` computes it in eval mode.
+    """The mean action loss of the saved policy at ``checkpoint_dir`` on ``episodes`` (default: all) of the dataset
+    at ``dataset_root``, every frame of them one sample, as the policy's ``forward`` computes it in eval mode.
 
     Returns ``loss`` (the batch action losses weighted by the terms each averages, so that for a held-out set of one
     embodiment it does not depend on ``batch_size``; MXT+ weighs a batch mixing embodiments by its mixture weights),
@@ -142,7 +143,8 @@ def offline_action_loss(
                 first = int(batch["index"].flatten()[0])
                 raise ValueError(
                     f"{checkpoint_dir} on {dataset_root}: {term} is {value} on the batch of episodes {held} starting "
-                    f"at frame index {first}; check those frames with `egox-validate --root {dataset_root}`"
+                    f"at frame index {first}: a non-finite weight of the checkpoint or value of those frames (check "
+                    f"the frames with `egox-validate --root {dataset_root}`)"
                 )
             total += value * weight
             weights += weight
@@ -154,6 +156,6 @@ def offline_action_loss(
         "policy_type": policy_type,
         "checkpoint": str(checkpoint_dir),
         "dataset": str(dataset_root),
-        "episodes": [int(e) for e in episodes],
+        "episodes": [int(e) for e in dataset.episodes],
         "batch_size": batch_size,
     }

@@ -105,7 +105,7 @@ def test_the_training_datasets_masks_do_not_fit_the_held_out_frames(
 
 def test_batch_size_does_not_change_the_loss(mxt_plus_human, hand_leaves_dataset):
     small = offline_action_loss(mxt_plus_human, hand_leaves_dataset, [0, 1], batch_size=7)
-    large = offline_action_loss(mxt_plus_human, hand_leaves_dataset, [0, 1], batch_size=48)
+    large = offline_action_loss(mxt_plus_human, hand_leaves_dataset, batch_size=48)  # every episode
     assert small["loss"] == pytest.approx(large["loss"], rel=1e-6)
     assert small["n_samples"] == large["n_samples"] == 2 * HUMAN_FRAMES
 
