@@ -222,7 +222,7 @@ def _train(
             seed=TRAIN_SEED,
         )
     run_command(command, log=log, env=cpu_train_env(policy))
-    # Checkpoint folders are named by step, zero-padded to the digits of --steps.
+    # Checkpoint folders are named by step, zero-padded to 6 digits or those of --steps.
     checkpoints = sorted((p.name for p in (out / "checkpoints").iterdir() if p.name.isdigit()), key=int)
     record = {"episodes": episodes, "n_episodes": len(episodes), "frames": frames, "steps": args.steps}
     record |= {"batch_size": BATCH_SIZE, "checkpoints": checkpoints, "wall_s": time.monotonic() - start}

@@ -7,6 +7,7 @@ import importlib.util
 import itertools
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -142,11 +143,9 @@ def test_the_script_trains_nested_subsets_fits_and_resumes(tmp_path, capsys):
     # As if killed after the step-2 checkpoint of the 3-episode subset: it resumes there, the rest is cached.
     checkpoints = out / "train" / "3ep" / "checkpoints"
     (out / "train" / "3ep.json").unlink()
-    for path in sorted((checkpoints / "4").rglob("*"), reverse=True):
-        path.unlink() if path.is_file() else path.rmdir()
-    (checkpoints / "4").rmdir()
+    shutil.rmtree(checkpoints / "000004")
     (checkpoints / "last").unlink()
-    os.symlink("2", checkpoints / "last")
+    os.symlink("000002", checkpoints / "last")
     bench_scaling.main(argv)
     assert "--resume=true" in (out / "logs" / "train_3ep.log").read_text()
     assert (out / "logs" / "train_2ep.log").read_text().count("$ ") == 1

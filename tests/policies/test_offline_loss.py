@@ -9,13 +9,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import HUMAN_FRAMES
 
 import lerobot_egox  # noqa: F401  (registers mxt_plus / mxt)
 from lerobot_egox.policies.action_masks import ChunkActionMasks
 from lerobot_egox.policies.offline_loss import offline_action_loss
 
-HUMAN_FRAMES = 24  # the frames per episode of the hand_leaves_dataset fixture
-HELD_OUT = [1]  # its second episode: frames 24..47
+HELD_OUT = [1]  # the second episode of hand_leaves_dataset: frames 24..47
 
 
 def _save_policy(train_root: Path, out: Path, policy_type: str, **overrides) -> Path:
@@ -34,7 +34,9 @@ def _save_policy(train_root: Path, out: Path, policy_type: str, **overrides) -> 
     return out
 
 
-def _reference_loss(checkpoint: Path, root: Path, episodes: list[int], masks_root: Path | None) -> tuple[float, dict]:
+def _reference_loss(
+    checkpoint: Path, root: Path, episodes: list[int], masks_root: Path | None
+) -> tuple[torch.Tensor, dict]:
     """One eval-mode forward of the checkpoint over every sample of ``episodes`` at once (one batch), its chunk
     masks read from ``masks_root`` (None: the current frame's mask at every chunk step)."""
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
