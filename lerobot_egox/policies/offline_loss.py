@@ -52,6 +52,7 @@ def _batch_weight(policy_type: str, batch: dict) -> int:
 
 
 def _load_policy(checkpoint_dir: Path, device: str):
+    from draccus.utils import DecodingError
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -62,7 +63,13 @@ def _load_policy(checkpoint_dir: Path, device: str):
             f"{checkpoint_dir} has no config.json: pass a saved policy folder, e.g. "
             "<output_dir>/checkpoints/last/pretrained_model"
         )
-    config = PreTrainedConfig.from_pretrained(checkpoint_dir)
+    try:
+        config = PreTrainedConfig.from_pretrained(checkpoint_dir)
+    except DecodingError as error:
+        raise ValueError(
+            f"{checkpoint_dir / 'config.json'} does not parse as a config of the installed policy code ({error}): "
+            "it was saved by another version; train it again or load it with the version that saved it"
+        ) from None
     config.device = device
     loss_type(config)  # refuses an unsupported type before anything is loaded
     policy = get_policy_class(config.type).from_pretrained(checkpoint_dir, config=config)

@@ -152,6 +152,11 @@ def test_bad_inputs_are_refused_with_the_path_and_what_to_do(mxt_plus_human, han
         offline_action_loss(mxt_plus_human, hand_leaves_dataset, [1, 2])
     with pytest.raises(FileNotFoundError, match=r"no config\.json.*pretrained_model"):
         offline_action_loss(tmp_path, hand_leaves_dataset, HELD_OUT)
+    older = shutil.copytree(mxt_plus_human, tmp_path / "older")  # as saved by a version with another field
+    config = json.loads((older / "config.json").read_text())
+    (older / "config.json").write_text(json.dumps({**config, "retired_field": 1}))
+    with pytest.raises(ValueError, match=r"older/config\.json does not parse.*retired_field.*saved by another version"):
+        offline_action_loss(older, hand_leaves_dataset, HELD_OUT)
 
 
 def test_a_non_finite_loss_names_the_batch(mxt_plus_human, hand_leaves_dataset, tmp_path):
