@@ -22,6 +22,7 @@ from lerobot_egox import geometry, layout
 from lerobot_egox.egox_meta import build_egox_meta
 from lerobot_egox.embodiments import EmbodimentSpec, get_embodiment
 from lerobot_egox.errors import EgoXDataError
+from lerobot_egox.scheduling import keep_scheduling_policy
 from lerobot_egox.statistics import RunningStats
 
 ROTATION_TOLERANCE = 1e-3
@@ -222,7 +223,8 @@ class EgoXDatasetWriter:
         """Write the current episode (videos, parquet, metadata) and count it in the per-embodiment statistics."""
         if not self._episode_rows:
             raise EgoXDataError("save_episode() with no frames", episode=self._episode_index)
-        self.dataset.save_episode()
+        with keep_scheduling_policy():  # the AV1 encoder would leave this process real-time (see scheduling.py)
+            self.dataset.save_episode()
         embodiment = self._episode_embodiment
         assert embodiment is not None
         stats = self._stats.setdefault(
