@@ -106,3 +106,14 @@ def test_all_bad_raises(tmp_path: Path):
     with pytest.raises(EgoXDataError, match="no episode could be converted"):
         run(episodes(("bad", {"bad_frame": 0})), tmp_path / "out", skip_bad=True)
     assert not (tmp_path / "out").exists() and not work_dir(tmp_path / "out").exists()
+
+
+def test_resume_with_other_shards_is_refused(tmp_path: Path):
+    root = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        run(episodes(("a", {}), ("b", {"crash_frame": 1})), root, shard_episodes=1)
+    with pytest.raises(ValueError, match="episodes or --shard_episodes differ"):
+        run(episodes(("a", {}), ("b", {})), root, shard_episodes=2, resume=True)
+    with pytest.raises(ValueError, match="episodes or --shard_episodes differ"):
+        run(episodes(("a", {}), ("b", {}), ("c", {})), root, shard_episodes=1, resume=True)
+    assert run(episodes(("a", {}), ("b", {})), root, shard_episodes=1, resume=True).resumed_episodes == 1
