@@ -13,6 +13,7 @@ import dill
 import numpy as np
 import pytest
 from human_recordings import write_egodex_episode, write_mp4
+from robot_recordings import ARM_XML, MAPPING, write_joint_space_dataset
 
 from lerobot_egox import layout
 from lerobot_egox.dataset_converters.distributed import task_shards
@@ -116,6 +117,18 @@ def test_local_executor_with_two_workers_gives_the_single_process_dataset(
     assert validate_dataset(root) == []
     assert_single_process_content(content(root), single_process)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no work directory, logs or staging left
+
+
+def test_a_robot_source_converts_on_the_local_executor(tmp_path: Path):
+    """The lerobot source's episodes (a LeRobotDataset reader and a MuJoCo model each) go to the pool's processes."""
+    src = write_joint_space_dataset(tmp_path / "z1_source")
+    (tmp_path / "arm.xml").write_text(ARM_XML)
+    (tmp_path / "mapping.json").write_text(json.dumps(MAPPING))
+    args = ["lerobot", "--src", str(src), "--embodiment", "z1", "--mapping", str(tmp_path / "mapping.json")]
+    args += ["--image_size", *SIZE, "--no_progress", "--shard_episodes", "1"]
+    assert main([*args, "--root", str(tmp_path / "single")]) == 0
+    assert main([*args, "--root", str(tmp_path / "pool"), "--executor", "local", "--workers", "2"]) == 0
+    assert_same_content(content(tmp_path / "pool"), content(tmp_path / "single"))
 
 
 def finished_shards(work: Path) -> dict[str, tuple[int, int]]:
