@@ -45,7 +45,7 @@ from lerobot_egox.library_output import quiet_library_output
 LOCAL_LOGS = "logs"  # datatrove's logs of a local run, inside the work directory
 DEFAULT_SLURM_TIME = "04:00:00"  # wall-clock limit of one Slurm task (HH:MM:SS)
 DEFAULT_CPUS_PER_TASK = 2  # one for the converter, one for LeRobot's video encoder
-DEFAULT_MEM_PER_CPU_GB = 4  # a conversion process takes about 1.2 GB (torch, LeRobot and MuJoCo) plus its episode
+DEFAULT_MEM_PER_CPU_GB = 4  # a conversion process: about 0.8 GB of imports (torch, LeRobot, MuJoCo) plus its episode
 
 
 def task_shards(shards: int, rank: int, tasks: int) -> range:
