@@ -93,7 +93,7 @@ class PublishShards(PipelineStep):
         if rank != 0:
             return
         try:
-            summary = publish_conversion(self.plan, self.overwrite, resumed_episodes(self.plan))
+            summary = publish_conversion(self.plan, self.overwrite)
             logger.info(summary.describe())
         finally:
             if self.cleanup is not None:
