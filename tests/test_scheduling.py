@@ -3,10 +3,10 @@
 import os
 
 import numpy as np
+from test_dataset_writer import z1_frame
 
 from lerobot_egox.dataset_writer import EgoXDatasetWriter
 from lerobot_egox.scheduling import keep_scheduling_policy
-from test_dataset_writer import z1_frame
 
 
 def test_the_policy_changed_inside_is_restored():
