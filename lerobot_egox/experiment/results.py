@@ -23,20 +23,28 @@ CONFIDENCE = 0.95
 VIDEOS_DIR = "videos"
 
 
+SCORE_RANGE = (0.0, 1.0)  # a task score is the fraction of the task done
+
+
 def wilson_interval(successes: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
     """Wilson score interval of a success rate (scipy's ``binomtest``)."""
     interval = stats.binomtest(successes, n).proportion_ci(confidence_level=confidence, method="wilson")
     return float(interval.low), float(interval.high)
 
 
-def mean_interval(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple[float, float] | None:
-    """Student-t interval of a mean; ``None`` for fewer than two values."""
+def mean_interval(
+    values: Sequence[float], confidence: float = CONFIDENCE, bounds: tuple[float, float] | None = None
+) -> tuple[float, float] | None:
+    """Student-t interval of a mean, cut to ``bounds`` (the range the values can take) when given; ``None`` for
+    fewer than two values."""
     if len(values) < 2:
         return None
     mean, sem = sum(values) / len(values), stats.sem(values)
     if sem == 0:
         return mean, mean
     low, high = stats.t.interval(confidence, len(values) - 1, loc=mean, scale=sem)
+    if bounds is not None:
+        low, high = max(low, bounds[0]), min(high, bounds[1])
     return float(low), float(high)
 
 
@@ -67,7 +75,7 @@ def eval_summary(eval_info: Path, seed: int = EVAL_SEED) -> tuple[dict, list[str
         "success_rate": sum(successes) / n,
         "ci95": list(wilson_interval(sum(successes), n)),
         "score": sum(scores) / n,
-        "score_ci95": mean_interval(scores),
+        "score_ci95": mean_interval(scores, bounds=SCORE_RANGE),
         "n_episodes": n,
         "seed": seed,
         "episode_seeds": [seed + i for i in range(n)],

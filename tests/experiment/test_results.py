@@ -12,6 +12,13 @@ def test_wilson_interval_matches_the_textbook_values():
     assert wilson_interval(0, 1) == pytest.approx((0.0, 0.7935), abs=1e-4)
 
 
+def test_mean_interval_is_cut_to_the_range_the_values_can_take():
+    scores = [1.0] * 8 + [0.2, 0.4]
+    low, high = mean_interval(scores)
+    assert high > 1.0
+    assert mean_interval(scores, bounds=(0.0, 1.0)) == (pytest.approx(low), 1.0)
+
+
 def test_mean_interval_needs_two_values():
     assert mean_interval([0.5]) is None
     low, high = mean_interval([0.0, 1.0])
