@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from matplotlib import image
 
-from lerobot_egox.experiment.results import mean_interval, wilson_interval
+from lerobot_egox.experiment.results import SCORE_RANGE, mean_interval, wilson_interval
 from lerobot_egox.scripts.report import main
 
 ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
@@ -85,7 +85,7 @@ def test_report_of_an_eval_and_an_experiment(tmp_path: Path):
     assert (first["embodiment"], first["task"], first["variant"]) == ("z1", "scoop", "ood")
     assert first["success_rate"] == 0.5 and first["ci95"] == pytest.approx(wilson_interval(2, 4))
     assert first["score"] == pytest.approx(0.6875)  # the mean final score, sum_rewards; not max_rewards
-    assert first["score_ci95"] == pytest.approx(mean_interval(scores))
+    assert first["score_ci95"] == pytest.approx(mean_interval(scores, bounds=SCORE_RANGE))  # cut at a score of 1
     assert first["n_episodes"] == 4 and first["episode_seeds"] == [7, 8, 9, 10]
     assert rows[1]["method"] == "act" and rows[1]["score"] == 0.55 and rows[1]["source"] == str(experiment)
 
