@@ -28,21 +28,10 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from lerobot_egox.experiment.plans import CPU_POLICY_ARGS
+
 BATCH_SIZE = 32
 UNBOUNDED_STEPS = 10_000_000  # lerobot-train's --steps; the wall-clock budget stops the run first
-POLICY_ARGS = {
-    "mxt_plus": ["--policy.type=mxt_plus"],
-    "mxt": ["--policy.type=mxt"],
-    # Stock ACT cut down for CPU, with MXT+'s chunking (30 steps predicted, 10 executed).
-    "act": [
-        "--policy.type=act",
-        "--policy.pretrained_backbone_weights=null",
-        "--policy.dim_model=256",
-        "--policy.dim_feedforward=1024",
-        "--policy.chunk_size=30",
-        "--policy.n_action_steps=10",
-    ],
-}
 
 
 def _collect(embodiment: str, task: str, demos: int, root: Path, log: Path) -> None:
@@ -77,7 +66,7 @@ def _train(
     command = lerobot_train_command(
         data,
         out,
-        POLICY_ARGS[policy] + extra_args,
+        [*CPU_POLICY_ARGS[policy], *extra_args],
         steps or UNBOUNDED_STEPS,
         BATCH_SIZE,
         num_workers=CPU_NUM_WORKERS,
@@ -139,7 +128,7 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--targets", default="xarm7:sort,z1:scoop", help="comma-separated EMBODIMENT:TASK")
-    parser.add_argument("--policies", default="mxt_plus,act", help=f"comma-separated, of {sorted(POLICY_ARGS)}")
+    parser.add_argument("--policies", default="mxt_plus,act", help=f"comma-separated, of {sorted(CPU_POLICY_ARGS)}")
     parser.add_argument("--demos", type=int, default=50)
     parser.add_argument("--minutes", type=float, default=60.0, help="lerobot-train wall-clock budget per policy")
     parser.add_argument(

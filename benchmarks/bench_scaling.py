@@ -42,26 +42,14 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy import stats
 
+from lerobot_egox.experiment.plans import COLLECT_ATTEMPTS_PER_DEMO, CPU_POLICY_ARGS
+
 BATCH_SIZE = 32
 MIN_FIT_POINTS = 3  # a two-parameter fit on fewer points has no residual to estimate its uncertainty from
 MIN_CORRELATION_POINTS = 3  # Pearson's and Spearman's p-values need at least 3 pairs
 CONFIDENCE = 0.95  # of the fit's band
 HELDOUT_SEED = 50_000  # first egox-collect seed of the held-out demos of --experiment
-COLLECT_ATTEMPTS_PER_DEMO = 3  # egox-collect's default --max_attempts is 3 x --episodes
 DATA_SIZE = "training frames"  # what D counts
-POLICY_ARGS = {
-    "mxt_plus": ["--policy.type=mxt_plus"],
-    "mxt": ["--policy.type=mxt"],
-    # Stock ACT cut down for CPU, with MXT+'s chunking (30 steps predicted, 10 executed), as in bench_learning.
-    "act": [
-        "--policy.type=act",
-        "--policy.pretrained_backbone_weights=null",
-        "--policy.dim_model=256",
-        "--policy.dim_feedforward=1024",
-        "--policy.chunk_size=30",
-        "--policy.n_action_steps=10",
-    ],
-}
 # The settings that make a training stage; a run folder refuses other values (the fractions may change).
 STAGE_SETTINGS = ("data", "val_episodes", "steps", "policy", "extra_args", "checkpoint_every", "batch_size")
 
@@ -214,7 +202,7 @@ def _train(
         command = lerobot_train_command(
             data,
             out,
-            [*POLICY_ARGS[policy], *extra, f"--dataset.episodes=[{','.join(map(str, episodes))}]"],
+            [*CPU_POLICY_ARGS[policy], *extra, f"--dataset.episodes=[{','.join(map(str, episodes))}]"],
             args.steps,
             BATCH_SIZE,
             num_workers=CPU_NUM_WORKERS,
@@ -424,7 +412,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--val-episodes", type=int, default=5, help="the last N episodes, held out")
     parser.add_argument("--steps", type=int, required=True, help="lerobot-train steps of every subset")
     parser.add_argument("--checkpoint-every", type=int, help="steps (default: --steps / 4)")
-    parser.add_argument("--policy", default="mxt_plus", choices=sorted(POLICY_ARGS))
+    parser.add_argument("--policy", default="mxt_plus", choices=sorted(CPU_POLICY_ARGS))
     parser.add_argument(
         "--extra-args",
         default="",

@@ -176,6 +176,14 @@ ACT_ARGS = (
     f"--policy.chunk_size={CHUNK_SIZE}",
     f"--policy.n_action_steps={N_ACTION_STEPS}",
 )
+# Stock ACT cut down for CPU (19 M parameters): the cpu plan's and the benchmarks' baseline.
+CPU_ACT_ARGS = (*ACT_ARGS, "--policy.dim_model=256", "--policy.dim_feedforward=1024")
+# lerobot-train's policy flags of each trainable type at the CPU sizes (MXT+ and MXT at their default preset).
+CPU_POLICY_ARGS: dict[str, tuple[str, ...]] = {
+    "mxt_plus": ("--policy.type=mxt_plus",),
+    "mxt": ("--policy.type=mxt",),
+    "act": CPU_ACT_ARGS,
+}
 
 PLANS: dict[str, Plan] = {
     "smoke": Plan(
@@ -226,7 +234,7 @@ PLANS: dict[str, Plan] = {
         checkpoint_every=2000,
         eval_episodes=10,
         eval_batch_size=2,
-        act_args=(*ACT_ARGS, "--policy.dim_model=256", "--policy.dim_feedforward=1024"),
+        act_args=CPU_ACT_ARGS,
         # Batch 32: MXT+ 160 samples/s (0.2 s per step) and ACT 1.0 s per step measured with those settings on the
         # idle machine (2026-12-16); MXT scaled from MXT+ by their ratio at batch 8 (docs/mxt_plus.md, 45.0 / 31.5)
         step_s={"act": 1.0, "mxt_plus": 0.2, "mxt": 0.14},
