@@ -12,7 +12,7 @@ import numpy as np
 from lerobot_egox import geometry, layout
 from lerobot_egox.envs.controller import Controller
 from lerobot_egox.envs.registration import SIMULATED, simulated_embodiment, simulated_task
-from lerobot_egox.envs.scene import SUBSTEPS, compiled_model
+from lerobot_egox.envs.scene import SUBSTEPS, compiled_model, set_render_quality
 from lerobot_egox.envs.tasks import Evaluation
 
 SETTLE_STEPS = 60  # physics steps after a reset, before the first observation
@@ -138,6 +138,7 @@ class EgoXEnv(gym.Env):
         if self._frame is None:
             if self._renderer is None:
                 h, w = self.image_size
+                set_render_quality(self.model, self.image_size)
                 self._renderer = mujoco.Renderer(self.model, h, w)
             self._renderer.update_scene(self.data, self._camera)
             self._frame = self._renderer.render().copy()

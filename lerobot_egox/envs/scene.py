@@ -13,6 +13,12 @@ SUBSTEPS = 30  # physics steps per control step
 TIMESTEP = 1.0 / (layout.FPS * SUBSTEPS)
 TABLE_FAR_EDGE = 0.95  # world x of the table's far edge; its near edge is the robot's `table_near_edge`
 TABLE_HALF_WIDTH = 0.6
+# Offscreen rendering. Under Mesa's software renderer (the CPU machines this runs on) the shadow map and the
+# multisampling dominate a 96x96 frame: 4x multisampling and a 1024 px shadow map cost 2.6x the time of no
+# multisampling and a 256 px map, with shadows that look the same at that size.
+MSAA_SAMPLES = 0
+SHADOW_MAP_PX_PER_IMAGE_PX = 2  # shadow-map side per pixel of the frame's longer side
+SHADOW_MAP_PX_RANGE = (256, 2048)
 
 
 def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
@@ -23,7 +29,7 @@ def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
     return f"""<mujoco model="egox_{robot.spec.name}">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{TIMESTEP:.8f}" integrator="implicitfast" cone="elliptic" impratio="10"/>
-<visual><global offwidth="640" offheight="480"/><quality shadowsize="1024"/></visual>
+<visual><global offwidth="640" offheight="480"/><quality offsamples="{MSAA_SAMPLES}"/></visual>
 <asset>
 <texture name="floor" type="2d" builtin="checker" rgb1="0.35 0.35 0.38" rgb2="0.3 0.3 0.33" width="64" height="64"/>
 <material name="floor" texture="floor" texrepeat="8 8"/>
@@ -42,6 +48,12 @@ def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
 <actuator>{robot.actuators}</actuator>
 {robot.extra}
 </mujoco>"""
+
+
+def set_render_quality(model: mujoco.MjModel, image_size: tuple[int, int]) -> None:
+    """Size ``model``'s shadow map for frames of ``image_size`` (height, width); call before making its renderer."""
+    low, high = SHADOW_MAP_PX_RANGE
+    model.vis.quality.shadowsize = min(high, max(low, SHADOW_MAP_PX_PER_IMAGE_PX * max(image_size)))
 
 
 @cache

@@ -1,4 +1,5 @@
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -164,3 +165,24 @@ def test_render_is_the_frame_of_the_current_state():
     frame[:] = 0  # a caller's copy
     env._renderer.update_scene(env.data, env._camera)
     np.testing.assert_array_equal(env.render(), env._renderer.render())
+
+
+@pytest.mark.parametrize("embodiment,task", [("xarm7", "sort"), ("g1", "sort")])
+def test_fast_render_quality_keeps_the_shadows_of_full_quality(embodiment, task):
+    """Frames rendered with the small shadow map and no multisampling look like MuJoCo's full-quality frames
+    (4x multisampling, a 1024 px shadow map): the same shadows, differences only along edges."""
+    env = EgoXEnv(embodiment, task, "id", image_size=(96, 96))
+    env.reset(seed=3)
+    fast = env.render().astype(int)
+
+    def frame_with(shadow_map_px: int, msaa_samples: int) -> np.ndarray:
+        env.model.vis.quality.shadowsize = shadow_map_px
+        env.model.vis.quality.offsamples = msaa_samples
+        with mujoco.Renderer(env.model, 96, 96) as renderer:
+            renderer.update_scene(env.data, env._camera)
+            return renderer.render().astype(int)
+
+    full, shadowless = frame_with(1024, 4), frame_with(0, 4)
+    env.close()
+    assert np.abs(fast - full).mean() < 4.0  # levels of 255; measured 1.9 (xarm7) and 3.2 (g1)
+    assert np.abs(shadowless - full).mean() > 3 * np.abs(fast - full).mean()  # the test can see missing shadows

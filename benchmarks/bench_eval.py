@@ -1,0 +1,110 @@
+"""lerobot-eval speed: env steps/s of the stock ``lerobot-eval`` in the EgoX MuJoCo env, per policy.
+
+    .venv/bin/python benchmarks/bench_eval.py                           # MXT+, MXT, ACT; xarm7 sort; batch 2
+    .venv/bin/python benchmarks/bench_eval.py --policies mxt_plus --batch-sizes 1,2 --episodes 4
+
+Each policy is made by one ``lerobot-train`` step on a generated EgoX dataset (its weights do not matter for speed),
+then run by ``lerobot-eval`` for ``--episodes`` episodes of ``--episode-length`` steps. env steps/s is episodes x
+episode length over lerobot-eval's own ``eval_s`` (its rollout loop: env steps with rendering, policy inference,
+video frames); the whole ``lerobot-eval`` wall time, start-up included, is printed next to it. An untrained policy
+never ends an episode early; the script checks that no episode succeeded, since a success would end it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+REPO_ID = "local/bench_eval"
+TRAIN_FRAMES = 60  # frames per generated episode; longer than MXT+'s dreaming offsets and ACT's chunk
+
+
+def make_checkpoint(policy: str, dataset: Path, out: Path, log: Path) -> Path:
+    """One lerobot-train step of ``policy`` on ``dataset``; the saved ``pretrained_model`` folder."""
+    from lerobot_egox.commands import cpu_train_env, lerobot_train_command, run_command
+    from lerobot_egox.experiment.plans import CPU_POLICY_ARGS
+
+    command = lerobot_train_command(
+        dataset, out, CPU_POLICY_ARGS[policy], steps=1, batch_size=2, repo_id=REPO_ID, num_workers=0, save_freq=1
+    )
+    run_command(command, log=log, env=cpu_train_env(policy))
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def time_eval(checkpoint: Path, args: argparse.Namespace, batch_size: int, out: Path, log: Path) -> dict:
+    """lerobot-eval of ``checkpoint``: env steps/s over its rollout loop and the wall time of the whole command."""
+    from lerobot_egox.commands import lerobot_eval_command, run_command
+
+    command = lerobot_eval_command(
+        checkpoint,
+        out,
+        args.embodiment,
+        args.task,
+        n_episodes=args.episodes,
+        batch_size=batch_size,
+        image_size=(args.image_size, args.image_size),
+        episode_length=args.episode_length,
+        seed=100_000,
+    )
+    start = time.perf_counter()
+    run_command(command, log=log)
+    wall_s = time.perf_counter() - start
+    overall = json.loads((out / "eval_info.json").read_text())["overall"]
+    if overall["pc_success"]:
+        raise SystemExit(f"an episode succeeded and ended early, so the step count is unknown (see {log})")
+    env_steps = args.episodes * args.episode_length
+    return {"env_steps_per_s": env_steps / overall["eval_s"], "eval_s": overall["eval_s"], "wall_s": wall_s}
+
+
+def main() -> None:
+    from lerobot_egox.synthetic import write_synthetic_dataset
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--policies", default="mxt_plus,mxt,act")
+    parser.add_argument("--embodiment", default="xarm7")
+    parser.add_argument("--task", default="sort")
+    parser.add_argument("--batch-sizes", default="2", help="comma-separated eval.batch_size values")
+    parser.add_argument("--episodes", type=int, default=4)
+    parser.add_argument("--episode-length", type=int, default=100, help="env steps per episode")
+    parser.add_argument("--image-size", type=int, default=96)
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    args = parser.parse_args()
+    batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
+
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        dataset = write_synthetic_dataset(
+            work / "data",
+            embodiments=(args.embodiment,),
+            episodes=2,
+            frames=TRAIN_FRAMES,
+            image_size=(args.image_size, args.image_size),
+            repo_id=REPO_ID,
+        )
+        print(f"{'policy':9s} {'batch':>5s} {'env steps/s':>11s} {'eval_s':>7s} {'wall s':>7s}", flush=True)
+        for policy in args.policies.split(","):
+            checkpoint = make_checkpoint(policy, dataset, work / f"train_{policy}", work / f"train_{policy}.log")
+            for batch_size in batch_sizes:
+                name = f"eval_{policy}_{batch_size}"
+                row = {"policy": policy, "batch_size": batch_size}
+                row |= time_eval(checkpoint, args, batch_size, work / name, work / f"{name}.log")
+                results.append(row)
+                print(
+                    f"{policy:9s} {batch_size:5d} {row['env_steps_per_s']:11.1f} {row['eval_s']:7.1f} "
+                    f"{row['wall_s']:7.1f}",
+                    flush=True,
+                )
+    if args.json:
+        settings = {key: value for key, value in vars(args).items() if key != "json"}
+        args.json.write_text(json.dumps({"cpu_count": os.cpu_count(), "args": settings, "results": results}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
