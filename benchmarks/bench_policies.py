@@ -31,6 +31,8 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 REPO_ID = "local/bench_policies"
+MATMUL_PEAK_SIZE = 2048  # side of the square fp32 matmul that measures the machine's peak FLOP/s
+MATMUL_PEAK_REPEATS = 10
 
 
 def _rss_mb() -> float:
@@ -157,6 +159,29 @@ def _measure(policy_type: str, root: Path, args: argparse.Namespace) -> dict:
     }
 
 
+def matmul_peak_flops_per_s() -> float:
+    """This process's best fp32 matmul rate at its torch thread count, FLOP/s: the denominator of the MFU."""
+    import torch
+
+    a, b = torch.randn(MATMUL_PEAK_SIZE, MATMUL_PEAK_SIZE), torch.randn(MATMUL_PEAK_SIZE, MATMUL_PEAK_SIZE)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(MATMUL_PEAK_REPEATS):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - start)
+    return 2 * MATMUL_PEAK_SIZE**3 / best
+
+
+def update_step_flops(bench: _Bench) -> int:
+    """FLOPs of one update step (forward and backward), counted by ``torch.utils.flop_counter``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        bench.train_step(timed=False)
+    return counter.get_total_flops()
+
+
 def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -> dict[str, dict]:
     """Training step and inference times of all policies in one process, alternating, so that load from other
     processes on the machine hits every policy alike. ACT does one step per round, MXT+/MXT ``--round`` steps."""
@@ -175,12 +200,17 @@ def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -
             for _ in range(1 if bench.policy_type == "act" else args.round):
                 bench.train_step()
                 bench.infer()
+    peak = matmul_peak_flops_per_s()
     out = {}
     for bench in benches:
         step_s = statistics.median(bench.step_times)
+        flops = update_step_flops(bench)
         out[bench.key] = {
             "steps_timed": len(bench.step_times),
             "step_ms": 1000 * step_s,
+            "step_gflop": flops / 1e9,
+            "matmul_peak_gflop_per_s": peak / 1e9,
+            "mfu": flops / step_s / peak,
             "train_samples_per_s": args.batch_size / step_s,
             "latency_ms_median": 1000 * statistics.median(bench.latencies),
             "latency_ms_p10_p90": [1000 * q for q in statistics.quantiles(bench.latencies, n=10)[::8]],
@@ -300,25 +330,33 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
     )
     header = (
         f"{'policy':10} {'params(M)':>9} {'train smp/s':>11} {'step ms':>8} {'steps':>5} {'load smp/s':>10} "
-        f"{'train+load smp/s':>16} {'peak RSS MB':>11} {'chunk':>5} {'latency ms':>10}"
+        f"{'train+load smp/s':>16} {'peak RSS MB':>11} {'chunk':>5} {'latency ms':>10} {'GFLOP/step':>10} {'MFU':>5}"
     )
     print(header)
     for r in results:
         print(
             f"{r['policy']:10} {r['params_m']:9.2f} {r['train_samples_per_s']:11.1f} {r['step_ms']:8.1f} "
             f"{r['steps_timed']:5d} {r['load_samples_per_s']:10.1f} {r['train_with_loading_samples_per_s']:16.1f} "
-            f"{r['peak_rss_mb']:11.0f} {r['chunk_size']:5d} {r['latency_ms_median']:10.2f}"
+            f"{r['peak_rss_mb']:11.0f} {r['chunk_size']:5d} {r['latency_ms_median']:10.2f} {r['step_gflop']:10.2f} "
+            f"{100 * r['mfu']:4.0f}%"
         )
+    print(
+        f"MFU: the update step's FLOPs (torch.utils.flop_counter, forward and backward) per step time, over this "
+        f"process's best fp32 matmul rate ({results[0]['matmul_peak_gflop_per_s']:.0f} GFLOP/s, "
+        f"{MATMUL_PEAK_SIZE}x{MATMUL_PEAK_SIZE}, {torch.get_num_threads()} threads; target >= 40%)"
+    )
     by = {r["policy"]: r for r in results}
     if "mxt_plus" in by and "act" in by:
         ratio = by["mxt_plus"]["train_samples_per_s"] / by["act"]["train_samples_per_s"]
         with_loading = (
             by["mxt_plus"]["train_with_loading_samples_per_s"] / by["act"]["train_with_loading_samples_per_s"]
         )
-        print(f"MXT+ / ACT training samples/s: {ratio:.1f}x, with loading {with_loading:.1f}x (target >= 5x)")
+        print(
+            f"MXT+ / ACT (defaults) training samples/s: {ratio:.1f}x, with loading {with_loading:.1f}x (target >= 20x)"
+        )
     if "mxt_plus" in by and "mxt" in by:
         extra = by["mxt_plus"]["step_ms"] / by["mxt"]["step_ms"] - 1
-        print(f"dreaming adds {100 * extra:.0f}% to MXT's training step time (target <= 30%)")
+        print(f"dreaming adds {100 * extra:.0f}% to MXT's training step time (target <= 15%)")
         lat = by["mxt_plus"]["latency_ms_median"] / by["mxt"]["latency_ms_median"] - 1
         fmt = lambda r: "-".join(f"{v:.2f}" for v in r["latency_ms_p10_p90"])  # noqa: E731
         print(
