@@ -185,6 +185,8 @@ CPU_POLICY_ARGS: dict[str, tuple[str, ...]] = {
     "act": CPU_ACT_ARGS,
 }
 
+COSINE_SCHEDULE_ARGS = ("--policy.lr_schedule=cosine",)  # warm-up, then cosine to zero at --steps
+
 PLANS: dict[str, Plan] = {
     "smoke": Plan(
         name="smoke",
@@ -234,6 +236,10 @@ PLANS: dict[str, Plan] = {
         checkpoint_every=2000,
         eval_episodes=10,
         eval_batch_size=2,
+        # A short budget ends on an annealed learning rate instead of whichever constant-rate checkpoint comes last
+        # (Z1 Scoop at a constant rate: 13/20, 2/20, 11/20 at steps 4,000, 6,000, 8,000; docs/mxt_plus.md).
+        mxt_args=COSINE_SCHEDULE_ARGS,
+        finetune_args=COSINE_SCHEDULE_ARGS,
         act_args=CPU_ACT_ARGS,
         # Batch 32: MXT+ 160 samples/s (0.2 s per step) and ACT 1.0 s per step measured with those settings on the
         # idle machine (2026-12-16); MXT scaled from MXT+ by their ratio at batch 8 (docs/mxt_plus.md, 45.0 / 31.5)
