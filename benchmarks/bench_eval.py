@@ -52,8 +52,9 @@ def time_eval(checkpoint: Path, args: argparse.Namespace, batch_size: int, out: 
         episode_length=args.episode_length,
         seed=100_000,
     )
+    env = {"OMP_NUM_THREADS": str(args.torch_threads)} if args.torch_threads else None
     start = time.perf_counter()
-    run_command(command, log=log)
+    run_command(command, log=log, env=env)
     wall_s = time.perf_counter() - start
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     if overall["pc_success"]:
@@ -73,6 +74,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--episode-length", type=int, default=100, help="env steps per episode")
     parser.add_argument("--image-size", type=int, default=96)
+    parser.add_argument(
+        "--torch-threads", type=int, default=0, help="OMP_NUM_THREADS of lerobot-eval (0: torch's default)"
+    )
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
     batch_sizes = [int(b) for b in args.batch_sizes.split(",")]

@@ -116,6 +116,7 @@ class _Bench:
         self._cycle = itertools.cycle(self.batches)
         self.step_times: list[float] = []
         self.latencies: list[float] = []
+        self.inference_threads = args.inference_threads
 
     def train_step(self, timed: bool = True) -> None:
         """What lerobot-train's update_policy does: forward, backward, clip, optimizer step, ``policy.update()``."""
@@ -138,11 +139,14 @@ class _Bench:
         import torch
 
         self.policy.eval()
+        training_threads = torch.get_num_threads()
+        torch.set_num_threads(self.inference_threads or training_threads)
         with torch.no_grad():
             start = time.perf_counter()
             self.policy.predict_action_chunk(self.frame)
             if timed:
                 self.latencies.append(time.perf_counter() - start)
+        torch.set_num_threads(training_threads)
 
 
 def _measure(policy_type: str, root: Path, args: argparse.Namespace) -> dict:
@@ -288,6 +292,9 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="also time MXT+/MXT with chunk-relative EE-pose actions (action_frame=chunk_relative)",
     )
+    parser.add_argument(
+        "--inference-threads", type=int, default=0, help="torch threads of the latency measurement (0: the process's)"
+    )
     parser.add_argument("--root", type=Path, help="an existing dataset written for this benchmark (else a temp one)")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -326,7 +333,8 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
     print(
         f"EgoX dataset {args.embodiments} {args.image_size}x{args.image_size}, batch {args.batch_size}, "
         f"MXT preset {args.preset}, torch threads {torch.get_num_threads()}, {os.cpu_count()} CPUs, "
-        f"num_workers {args.num_workers}; step and latency medians from one interleaved process"
+        f"num_workers {args.num_workers}, inference threads {args.inference_threads or torch.get_num_threads()}; "
+        "step and latency medians from one interleaved process"
     )
     header = (
         f"{'policy':10} {'params(M)':>9} {'train smp/s':>11} {'step ms':>8} {'steps':>5} {'load smp/s':>10} "
