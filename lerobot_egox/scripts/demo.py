@@ -6,7 +6,7 @@
 4. evaluate the checkpoint in the same task with ``lerobot-eval --env.type=egox``.
 
 The defaults (Z1 Scoop, 25 demonstrations, 3,000 steps at batch 32 with a cosine learning-rate schedule, 10
-evaluation episodes) took 19 minutes on a 2-core CPU and succeeded in 7 of the 10 evaluation episodes
+evaluation episodes) took 16 minutes on a 2-core CPU and succeeded in 6 of the 10 evaluation episodes
 (docs/mxt_plus.md, "The demo").
 """
 
