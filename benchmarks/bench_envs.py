@@ -41,23 +41,24 @@ def expert_episode(args: tuple[str, str, str, int]) -> tuple[bool, float, int]:
     return bool(info["is_success"]), float(info["score"]), steps
 
 
-FULL_RENDER_QUALITY = {"shadowsize": 1024, "offsamples": 4}  # MuJoCo's 4x multisampling, a 1024 px shadow map
+PREVIOUS_RENDER_QUALITY = {"shadowsize": 1024, "offsamples": 4}  # what EgoX rendered with before set_render_quality
 
 
-def full_render_quality(model, image_size) -> None:
-    """The render quality EgoX used before its fast setting (``scene.set_render_quality``), for comparison."""
-    for name, value in FULL_RENDER_QUALITY.items():
+def previous_render_quality(model, image_size) -> None:
+    """The render quality EgoX used before ``scene.set_render_quality`` (4x multisampling, 1024 px shadows)."""
+    for name, value in PREVIOUS_RENDER_QUALITY.items():
         setattr(model.vis.quality, name, value)
 
 
-def bench_speed(embodiment: str, task: str, steps: int, render: bool, full_quality: bool = False) -> float:
-    """Env steps per second (expert actions, one env, this process); ``full_quality`` renders as before."""
+def bench_speed(embodiment: str, task: str, steps: int, render: bool, previous_quality: bool = False) -> float:
+    """Env steps per second (expert actions, one env, this process); ``previous_quality`` renders as EgoX did
+    before ``scene.set_render_quality``."""
     from lerobot_egox.envs.egox_env import EgoXEnv
     from lerobot_egox.envs.rollout import expert_rollout
 
     env = EgoXEnv(embodiment, task, "id", obs_type="pixels_agent_pos" if render else "agent_pos")
-    quality = mock.patch("lerobot_egox.envs.egox_env.set_render_quality", full_render_quality)
-    with quality if full_quality else contextlib.nullcontext():
+    quality = mock.patch("lerobot_egox.envs.egox_env.set_render_quality", previous_render_quality)
+    with quality if previous_quality else contextlib.nullcontext():
         # Expert episodes one after the other (seeds 0, 1, ...); resets count toward the time.
         stream = itertools.chain.from_iterable(expert_rollout(env, seed) for seed in itertools.count())
         next(stream)  # renderer and caches warm
@@ -96,15 +97,19 @@ def main() -> None:
 
     if args.only in (None, "speed"):
         print("\n## env steps/s (one env, one process; 96x96 rendering of the main camera)")
-        print(f"{'embodiment':10s} {'task':6s} {'no render':>10s} {'render':>10s} {'full quality':>13s}")
+        print(f"{'embodiment':10s} {'task':6s} {'no render':>10s} {'render':>10s} {'previous quality':>17s}")
         results["speed"] = {}
         for emb in args.embodiments:
             for task in (t for t in args.tasks if t in SIMULATED[emb]):
                 plain = bench_speed(emb, task, args.steps, render=False)
                 rendered = bench_speed(emb, task, args.steps, render=True)
-                full = bench_speed(emb, task, args.steps, render=True, full_quality=True)
-                results["speed"][f"{emb}/{task}"] = {"no_render": plain, "render": rendered, "render_full": full}
-                print(f"{emb:10s} {task:6s} {plain:10.1f} {rendered:10.1f} {full:13.1f}")
+                previous = bench_speed(emb, task, args.steps, render=True, previous_quality=True)
+                results["speed"][f"{emb}/{task}"] = {
+                    "no_render": plain,
+                    "render": rendered,
+                    "render_previous_quality": previous,
+                }
+                print(f"{emb:10s} {task:6s} {plain:10.1f} {rendered:10.1f} {previous:17.1f}")
 
     if args.only in (None, "collect"):
         print(f"\n## egox-collect frames/s ({args.collect_episodes} successful episodes, 96x96 video)")

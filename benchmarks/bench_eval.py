@@ -6,8 +6,10 @@
 Each policy is made by one ``lerobot-train`` step on a generated EgoX dataset (its weights do not matter for speed),
 then run by ``lerobot-eval`` for ``--episodes`` episodes of ``--episode-length`` steps. env steps/s is episodes x
 episode length over lerobot-eval's own ``eval_s`` (its rollout loop: env steps with rendering, policy inference,
-video frames); the whole ``lerobot-eval`` wall time, start-up included, is printed next to it. An untrained policy
-never ends an episode early; the script checks that no episode succeeded, since a success would end it.
+video frames and their encoding, closing the envs); the whole ``lerobot-eval`` wall time, start-up included, is
+printed next to it. ``--episodes`` must be a multiple of every batch size (lerobot-eval runs whole batches). An
+untrained policy never ends an episode early; the script checks that no episode succeeded, since a success would
+end it.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ def make_checkpoint(policy: str, dataset: Path, out: Path, log: Path) -> Path:
 def time_eval(checkpoint: Path, args: argparse.Namespace, batch_size: int, out: Path, log: Path) -> dict:
     """lerobot-eval of ``checkpoint``: env steps/s over its rollout loop and the wall time of the whole command."""
     from lerobot_egox.commands import lerobot_eval_command, run_command
+    from lerobot_egox.experiment.plans import EVAL_SEED
 
     command = lerobot_eval_command(
         checkpoint,
@@ -50,7 +53,7 @@ def time_eval(checkpoint: Path, args: argparse.Namespace, batch_size: int, out: 
         batch_size=batch_size,
         image_size=(args.image_size, args.image_size),
         episode_length=args.episode_length,
-        seed=100_000,
+        seed=EVAL_SEED,
     )
     env = {"OMP_NUM_THREADS": str(args.torch_threads)} if args.torch_threads else None
     start = time.perf_counter()
@@ -80,6 +83,8 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
     batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
+    if args.episode_length < 1 or any(b < 1 or args.episodes % b for b in batch_sizes):
+        parser.error("--episode-length must be positive and --episodes a multiple of every --batch-sizes value")
 
     results = []
     with tempfile.TemporaryDirectory() as tmp:

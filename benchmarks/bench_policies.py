@@ -140,13 +140,16 @@ class _Bench:
 
         self.policy.eval()
         training_threads = torch.get_num_threads()
-        torch.set_num_threads(self.inference_threads or training_threads)
-        with torch.no_grad():
-            start = time.perf_counter()
-            self.policy.predict_action_chunk(self.frame)
-            if timed:
-                self.latencies.append(time.perf_counter() - start)
-        torch.set_num_threads(training_threads)
+        if self.inference_threads:
+            torch.set_num_threads(self.inference_threads)
+        try:
+            with torch.no_grad():
+                start = time.perf_counter()
+                self.policy.predict_action_chunk(self.frame)
+                if timed:
+                    self.latencies.append(time.perf_counter() - start)
+        finally:
+            torch.set_num_threads(training_threads)
 
 
 def _measure(policy_type: str, root: Path, args: argparse.Namespace) -> dict:
@@ -189,6 +192,8 @@ def update_step_flops(bench: _Bench) -> int:
 def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -> dict[str, dict]:
     """Training step and inference times of all policies in one process, alternating, so that load from other
     processes on the machine hits every policy alike. ACT does one step per round, MXT+/MXT ``--round`` steps."""
+    import torch
+
     benches = [_Bench(t, root, args) for t in policy_types]
     if args.compare_action_masks:
         benches += [_Bench(t, root, args, current_frame_mask=True) for t in policy_types if t != "act"]
@@ -214,6 +219,7 @@ def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -
             "step_ms": 1000 * step_s,
             "step_gflop": flops / 1e9,
             "matmul_peak_gflop_per_s": peak / 1e9,
+            "torch_threads": torch.get_num_threads(),
             "mfu": flops / step_s / peak,
             "train_samples_per_s": args.batch_size / step_s,
             "latency_ms_median": 1000 * statistics.median(bench.latencies),
@@ -351,7 +357,7 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
     print(
         f"MFU: the update step's FLOPs (torch.utils.flop_counter, forward and backward) per step time, over this "
         f"process's best fp32 matmul rate ({results[0]['matmul_peak_gflop_per_s']:.0f} GFLOP/s, "
-        f"{MATMUL_PEAK_SIZE}x{MATMUL_PEAK_SIZE}, {torch.get_num_threads()} threads; target >= 40%)"
+        f"{MATMUL_PEAK_SIZE}x{MATMUL_PEAK_SIZE}, {results[0]['torch_threads']} threads; target >= 40%)"
     )
     by = {r["policy"]: r for r in results}
     if "mxt_plus" in by and "act" in by:

@@ -14,8 +14,8 @@ TIMESTEP = 1.0 / (layout.FPS * SUBSTEPS)
 TABLE_FAR_EDGE = 0.95  # world x of the table's far edge; its near edge is the robot's `table_near_edge`
 TABLE_HALF_WIDTH = 0.6
 # Offscreen rendering. Under Mesa's software renderer (the CPU machines this runs on) the shadow map and the
-# multisampling dominate a 96x96 frame: 4x multisampling and a 1024 px shadow map cost 2.6x the time of no
-# multisampling and a 256 px map, with shadows that look the same at that size.
+# multisampling dominate a 96x96 frame: 4x multisampling and a 1024 px shadow map cost 2.0-2.4x the render time of
+# no multisampling and a 256 px map, with shadows that look the same at that size (docs/simulation.md).
 MSAA_SAMPLES = 0
 SHADOW_MAP_PX_PER_IMAGE_PX = 2  # shadow-map side per pixel of the frame's longer side
 SHADOW_MAP_PX_RANGE = (256, 2048)

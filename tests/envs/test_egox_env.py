@@ -5,6 +5,7 @@ import pytest
 
 from lerobot_egox import geometry, layout
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.envs import scene
 from lerobot_egox.envs.egox_env import EgoXEnv
 from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, SIMULATED, gym_id
 
@@ -168,12 +169,13 @@ def test_render_is_the_frame_of_the_current_state():
 
 
 @pytest.mark.parametrize("embodiment,task", [("xarm7", "sort"), ("g1", "sort")])
-def test_fast_render_quality_keeps_the_shadows_of_full_quality(embodiment, task):
-    """Frames rendered with the small shadow map and no multisampling look like MuJoCo's full-quality frames
-    (4x multisampling, a 1024 px shadow map): the same shadows, differences only along edges."""
+def test_fast_render_quality_keeps_the_shadows_of_the_previous_quality(embodiment, task):
+    """The env renders without multisampling and with a 256 px shadow map at 96x96, and those frames look like the
+    previous quality's (4x multisampling, a 1024 px shadow map): the same shadows, differences only along edges."""
     env = EgoXEnv(embodiment, task, "id", image_size=(96, 96))
     env.reset(seed=3)
     fast = env.render().astype(int)
+    assert (env.model.vis.quality.offsamples, env.model.vis.quality.shadowsize) == (scene.MSAA_SAMPLES, 256)
 
     def frame_with(shadow_map_px: int, msaa_samples: int) -> np.ndarray:
         env.model.vis.quality.shadowsize = shadow_map_px
@@ -182,7 +184,14 @@ def test_fast_render_quality_keeps_the_shadows_of_full_quality(embodiment, task)
             renderer.update_scene(env.data, env._camera)
             return renderer.render().astype(int)
 
-    full, shadowless = frame_with(1024, 4), frame_with(0, 4)
+    previous, shadowless = frame_with(1024, 4), frame_with(0, 4)
     env.close()
-    assert np.abs(fast - full).mean() < 4.0  # levels of 255; measured 1.9 (xarm7) and 3.2 (g1)
-    assert np.abs(shadowless - full).mean() > 3 * np.abs(fast - full).mean()  # the test can see missing shadows
+    assert np.abs(fast - previous).mean() < 4.0  # levels of 255; measured 1.9 (xarm7) and 3.2 (g1)
+    assert np.abs(shadowless - previous).mean() > 3 * np.abs(fast - previous).mean()  # missing shadows show
+
+
+def test_shadow_map_follows_the_frame_size_within_its_range():
+    model = mujoco.MjModel.from_xml_string("<mujoco/>")
+    for image_size, shadow_map_px in (((32, 32), 256), ((96, 96), 256), ((480, 640), 1280), ((2000, 1500), 2048)):
+        scene.set_render_quality(model, image_size)
+        assert model.vis.quality.shadowsize == shadow_map_px
