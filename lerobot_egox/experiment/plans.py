@@ -30,6 +30,8 @@ EVAL_SEED = 100_000
 TRAIN_SEED = 1000
 
 # Measured costs on the 2-core CPU machine this was developed on (seconds); the dry run's estimates come from them.
+# The collection and env speeds predate the faster render quality (envs/scene.set_render_quality), so they are
+# upper bounds on time: on xArm7 and Z1 a rendered step is now 1.7-2.1x as fast (docs/simulation.md).
 # Collection frames/s: docs/simulation.md "Figures" (benchmarks/bench_envs.py --only collect, 96x96, 2026-12-14).
 COLLECT_FRAMES_PER_S: dict[tuple[str, str], float] = {
     ("g1", "sort"): 19.4,
