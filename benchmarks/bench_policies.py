@@ -149,7 +149,8 @@ class _Bench:
                 if timed:
                     self.latencies.append(time.perf_counter() - start)
         finally:
-            torch.set_num_threads(training_threads)
+            if self.inference_threads:
+                torch.set_num_threads(training_threads)
 
 
 def _measure(policy_type: str, root: Path, args: argparse.Namespace) -> dict:

@@ -29,7 +29,7 @@ def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
     return f"""<mujoco model="egox_{robot.spec.name}">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{TIMESTEP:.8f}" integrator="implicitfast" cone="elliptic" impratio="10"/>
-<visual><global offwidth="640" offheight="480"/><quality offsamples="{MSAA_SAMPLES}"/></visual>
+<visual><global offwidth="640" offheight="480"/></visual>
 <asset>
 <texture name="floor" type="2d" builtin="checker" rgb1="0.35 0.35 0.38" rgb2="0.3 0.3 0.33" width="64" height="64"/>
 <material name="floor" texture="floor" texrepeat="8 8"/>
@@ -51,8 +51,10 @@ def model_xml(robot: RobotModel, task_xml: str = "", lighting: str = "") -> str:
 
 
 def set_render_quality(model: mujoco.MjModel, image_size: tuple[int, int]) -> None:
-    """Size ``model``'s shadow map for frames of ``image_size`` (height, width); call before making its renderer."""
+    """Set ``model``'s offscreen multisampling and size its shadow map for frames of ``image_size`` (height, width);
+    call before making its renderer."""
     low, high = SHADOW_MAP_PX_RANGE
+    model.vis.quality.offsamples = MSAA_SAMPLES
     model.vis.quality.shadowsize = min(high, max(low, SHADOW_MAP_PX_PER_IMAGE_PX * max(image_size)))
 
 

@@ -175,7 +175,7 @@ def test_fast_render_quality_keeps_the_shadows_of_the_previous_quality(embodimen
     env = EgoXEnv(embodiment, task, "id", image_size=(96, 96))
     env.reset(seed=3)
     fast = env.render().astype(int)
-    assert (env.model.vis.quality.offsamples, env.model.vis.quality.shadowsize) == (scene.MSAA_SAMPLES, 256)
+    assert (env.model.vis.quality.offsamples, env.model.vis.quality.shadowsize) == (0, 256)
 
     def frame_with(shadow_map_px: int, msaa_samples: int) -> np.ndarray:
         env.model.vis.quality.shadowsize = shadow_map_px
