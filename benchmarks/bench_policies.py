@@ -4,7 +4,8 @@ For each policy, in its own process (so peak memory is its own): parameters, dat
 LeRobot DataLoader with the policy's delta indices, and peak RSS over a few training steps. Then, in one process
 that alternates between the policies (so load from other processes hits all of them alike): the training update
 step (forward, backward, clip, optimizer step, ``policy.update()``) on preloaded batches as samples/s, the same
-including the measured loading time, and the inference latency per action chunk (batch 1, lerobot-eval inputs).
+including the measured loading time, and the inference latency per action chunk (batch 1, lerobot-eval inputs, timed in
+bursts of chunks in a row as an eval loop asks for them).
 Prints a table and optionally writes JSON.
 
     .venv/bin/python benchmarks/bench_policies.py                      # small preset, 96x96, batch 8
@@ -12,6 +13,8 @@ Prints a table and optionally writes JSON.
     .venv/bin/python benchmarks/bench_policies.py --compare-action-masks   # per-chunk-step vs current-frame mask
     .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus --compare-action-heads   # flow vs L1 expert
     .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus --compare-action-frames  # chunk-relative
+    .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus,mxt --compare-dream-sampling  # one offset
+    .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus,mxt --compare-compiled  # compile_model=true
 """
 
 from __future__ import annotations
@@ -39,8 +42,13 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-# MXT+/MXT option variants timed next to the default by --compare-action-heads / --compare-action-frames.
-VARIANTS = {"flow": {"action_head": "flow"}, "chunk_relative": {"action_frame": "chunk_relative"}}
+# MXT+/MXT option variants timed next to the default by the --compare-* flags.
+VARIANTS = {
+    "flow": {"action_head": "flow"},
+    "chunk_relative": {"action_frame": "chunk_relative"},
+    "one_dream_offset": {"dream_offset_sampling": "one"},
+    "compiled": {"compile_model": True},
+}
 
 
 def _policy_config(policy_type: str, preset: str, overrides: dict | None = None):
@@ -134,8 +142,9 @@ class _Bench:
         if timed:
             self.step_times.append(time.perf_counter() - start)
 
-    def infer(self, timed: bool = True) -> None:
-        """One action chunk for one lerobot-eval style observation."""
+    def infer(self, chunks: int = 1, timed: bool = True) -> None:
+        """``chunks`` action chunks in a row for one lerobot-eval style observation, as an eval loop asks for them
+        (the first of a burst, after training steps, is not timed)."""
         import torch
 
         self.policy.eval()
@@ -144,10 +153,11 @@ class _Bench:
             torch.set_num_threads(self.inference_threads)
         try:
             with torch.no_grad():
-                start = time.perf_counter()
-                self.policy.predict_action_chunk(self.frame)
-                if timed:
-                    self.latencies.append(time.perf_counter() - start)
+                for index in range(chunks):
+                    start = time.perf_counter()
+                    self.policy.predict_action_chunk(self.frame)
+                    if timed and (index > 0 or chunks == 1):
+                        self.latencies.append(time.perf_counter() - start)
         finally:
             if self.inference_threads:
                 torch.set_num_threads(training_threads)
@@ -198,24 +208,35 @@ def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -
     benches = [_Bench(t, root, args) for t in policy_types]
     if args.compare_action_masks:
         benches += [_Bench(t, root, args, current_frame_mask=True) for t in policy_types if t != "act"]
-    for flag, variant in ((args.compare_action_heads, "flow"), (args.compare_action_frames, "chunk_relative")):
+    compared = (
+        (args.compare_action_heads, "flow", ("mxt_plus", "mxt")),
+        (args.compare_action_frames, "chunk_relative", ("mxt_plus", "mxt")),
+        (args.compare_dream_sampling, "one_dream_offset", ("mxt_plus",)),
+        (args.compare_compiled, "compiled", ("mxt_plus", "mxt")),
+    )
+    for flag, variant, types in compared:
         if flag:
-            benches += [_Bench(t, root, args, variant=variant) for t in policy_types if t != "act"]
+            benches += [_Bench(t, root, args, variant=variant) for t in policy_types if t in types]
+    warmup_s = {}
     for bench in benches:
-        for _ in range(args.warmup):
+        # A compiled policy compiles for each new embodiment grouping: warm it up on every preloaded batch.
+        start = time.perf_counter()
+        for _ in range(len(bench.batches) if bench.key.endswith("/compiled") else args.warmup):
             bench.train_step(timed=False)
             bench.infer(timed=False)
+        warmup_s[bench.key] = time.perf_counter() - start
     for _ in range(args.rounds):
         for bench in benches:
             for _ in range(1 if bench.policy_type == "act" else args.round):
                 bench.train_step()
-                bench.infer()
+            bench.infer(chunks=1 + args.round)
     peak = matmul_peak_flops_per_s()
     out = {}
     for bench in benches:
         step_s = statistics.median(bench.step_times)
         flops = update_step_flops(bench)
         out[bench.key] = {
+            "warmup_s": warmup_s[bench.key],  # with compile_model: the compilation
             "steps_timed": len(bench.step_times),
             "step_ms": 1000 * step_s,
             "step_gflop": flops / 1e9,
@@ -300,6 +321,16 @@ def main(argv: list[str] | None = None) -> None:
         help="also time MXT+/MXT with chunk-relative EE-pose actions (action_frame=chunk_relative)",
     )
     parser.add_argument(
+        "--compare-dream-sampling",
+        action="store_true",
+        help="also time MXT+ supervising one sampled dream offset per sample (dream_offset_sampling=one)",
+    )
+    parser.add_argument(
+        "--compare-compiled",
+        action="store_true",
+        help="also time MXT+/MXT under torch.compile (compile_model=true; compiling takes minutes)",
+    )
+    parser.add_argument(
         "--inference-threads", type=int, default=0, help="torch threads of the latency measurement (0: the process's)"
     )
     parser.add_argument("--root", type=Path, help="an existing dataset written for this benchmark (else a temp one)")
@@ -372,6 +403,16 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
     if "mxt_plus" in by and "mxt" in by:
         extra = by["mxt_plus"]["step_ms"] / by["mxt"]["step_ms"] - 1
         print(f"dreaming adds {100 * extra:.0f}% to MXT's training step time (target <= 15%)")
+        if "one_dream_offset" in by["mxt_plus"]:
+            extra = by["mxt_plus"]["one_dream_offset"]["step_ms"] / by["mxt"]["step_ms"] - 1
+            print(f"with one sampled dream offset per sample, dreaming adds {100 * extra:.0f}%")
+        if "compiled" in by["mxt_plus"] and "compiled" in by["mxt"]:
+            plus, mxt = by["mxt_plus"]["compiled"], by["mxt"]["compiled"]
+            print(
+                f"compiled: dreaming adds {100 * (plus['step_ms'] / mxt['step_ms'] - 1):.0f}%; inference latency "
+                f"per chunk MXT+ {plus['latency_ms_median']:.2f} ms, MXT {mxt['latency_ms_median']:.2f} ms "
+                f"(target <= 5 ms); compiling took {plus['warmup_s']:.0f} s and {mxt['warmup_s']:.0f} s"
+            )
         lat = by["mxt_plus"]["latency_ms_median"] / by["mxt"]["latency_ms_median"] - 1
         fmt = lambda r: "-".join(f"{v:.2f}" for v in r["latency_ms_p10_p90"])  # noqa: E731
         print(

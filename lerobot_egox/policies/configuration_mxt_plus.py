@@ -62,10 +62,12 @@ IMAGE_AUGMENTATIONS = ("none", "random_shift")
 DREAM_IMAGE_SOURCE = "image"
 DREAM_STATE_SOURCES = ("robot_joints", "ee_joints")
 DREAM_TARGETS = ("latent", "state")
+DREAM_OFFSET_SAMPLINGS = ("all", "one")
 MISSING_MODALITY_MODES = ("mask", "placeholder")
 ACTION_FRAMES = ("absolute", "chunk_relative")
 ACTION_HEADS = ("l1", "flow")
 LR_SCHEDULES = ("constant", "cosine")
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 EGOX_INPUTS = (layout.STATE_KEY, layout.STATE_MASK_KEY, layout.ACTION_MASK_KEY, layout.EMBODIMENT_ID_KEY)
 
 
@@ -172,6 +174,10 @@ class MXTPlusConfig(PreTrainedConfig):
     dreaming: bool = True
     # Future frame offsets K whose embodiment latents the dreaming expert predicts.
     dream_offsets: list[int] = field(default_factory=lambda: [5, 10])
+    # Offsets supervised per training sample: all (every offset with a future frame) or one (one of those, drawn
+    # uniformly per sample and step: the same expected loss for about 1/K of the teacher's cost); evaluation and
+    # validation losses use all.
+    dream_offset_sampling: str = "all"
     # What A_e reads: image, robot_joints, ee_joints.
     dream_sources: list[str] = field(default_factory=lambda: [DREAM_IMAGE_SOURCE, *DREAM_STATE_SOURCES])
     # latent: centred EMA-teacher latents of A_e; state: the future normalised joint state.
@@ -200,6 +206,12 @@ class MXTPlusConfig(PreTrainedConfig):
     # Steps of linear warmup of the "cosine" schedule.
     lr_warmup_steps: int = 500
 
+    # torch.compile the per-embodiment tokenizers, trunk and experts (LeRobot's compile_model): the first calls of
+    # each input shape compile (about a minute on a 2-core CPU), later ones run with fewer, fused kernels.
+    compile_model: bool = False
+    # torch.compile mode used with compile_model.
+    compile_mode: str = "default"
+
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.preset not in PRESETS:
@@ -223,6 +235,8 @@ class MXTPlusConfig(PreTrainedConfig):
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.lr_warmup_steps < 0:
             raise ValueError(f"lr_warmup_steps must be >= 0, got {self.lr_warmup_steps}")
+        if self.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
         if self.n_obs_steps != 1:
             raise ValueError(f"MXT+ uses one observation step; got n_obs_steps={self.n_obs_steps}")
         if self.image_augmentation not in IMAGE_AUGMENTATIONS:
@@ -252,6 +266,10 @@ class MXTPlusConfig(PreTrainedConfig):
         allowed = (DREAM_IMAGE_SOURCE, *DREAM_STATE_SOURCES)
         if not self.dream_sources or set(self.dream_sources) - set(allowed):
             raise ValueError(f"dream_sources must be a non-empty subset of {allowed}, got {self.dream_sources}")
+        if self.dream_offset_sampling not in DREAM_OFFSET_SAMPLINGS:
+            raise ValueError(
+                f"dream_offset_sampling must be one of {DREAM_OFFSET_SAMPLINGS}, got {self.dream_offset_sampling!r}"
+            )
         if self.dream_target not in DREAM_TARGETS:
             raise ValueError(f"dream_target must be one of {DREAM_TARGETS}, got {self.dream_target!r}")
         if set(self.dream_loss_weights) - set(EMBODIMENTS):

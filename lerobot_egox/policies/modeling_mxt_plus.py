@@ -59,6 +59,8 @@ IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
 STATE_PAD_KEY = f"{layout.STATE_KEY}_is_pad"
 ACTION_PAD_KEY = f"{layout.ACTION_KEY}_is_pad"
 INDEX_KEY = "index"
+# What compile_model compiles: the per-embodiment parts; batch parsing (a host sync per batch) stays eager.
+COMPILED_METHODS = ("_tokenize", "_trunk", "_predict", "_dream_loss")
 
 
 class SmallCNN(nn.Module):
@@ -454,6 +456,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
         self.mixture_weights: dict[str, float] = {}
         if dataset_stats is not None:
             self.set_embodiment_stats(dataset_stats)
+        if config.compile_model:
+            for method in COMPILED_METHODS:
+                setattr(self, method, torch.compile(getattr(self, method), mode=config.compile_mode))
         self.reset()
 
     # ----- set-up -------------------------------------------------------------------------------------------------
@@ -734,14 +739,22 @@ class MXTPlusPolicy(PreTrainedPolicy):
             )
         return valid
 
-    def _dream_targets(self, name: str, batch: dict[str, Tensor], rows: Tensor | None) -> Tensor:
-        """Targets at every offset: centred EMA-teacher latents (n, K, d) or normalised future joint states
-        (n, K, D). Latents are centred by the running centre (0 before the first training step), which the
-        teacher's raw latents of the unpadded offsets then move, in training."""
+    def _future(self, value: Tensor, rows: Tensor | None, chosen: Tensor | None) -> Tensor:
+        """The frames at the dream offsets of (B, 1 + K, ...) inputs for ``rows``: (n, K, ...), or (n, 1, ...) at
+        the ``chosen`` offset index of each row."""
+        future = self._take(value[:, 1:], rows)
+        return future if chosen is None else _pick(future, chosen)
+
+    def _dream_targets(
+        self, name: str, batch: dict[str, Tensor], rows: Tensor | None, chosen: Tensor | None = None
+    ) -> Tensor:
+        """Targets at every offset, or at the ``chosen`` one per row: centred EMA-teacher latents (n, K, d) or
+        normalised future joint states (n, K, D). Latents are centred by the running centre (0 before the first
+        training step), which the teacher's raw latents of the unpadded offsets then move, in training."""
         mods = self.embodiment_modules[name]
         norm = mods.normalizer
-        state = self._take(batch[layout.STATE_KEY][:, 1:], rows)
-        mask = self._take(batch[layout.STATE_MASK_KEY][:, 1:], rows)
+        state = self._future(batch[layout.STATE_KEY], rows, chosen)
+        mask = self._future(batch[layout.STATE_MASK_KEY], rows, chosen)
         state = (state - norm.state_mean) / norm.state_std * mask
         n, k = state.shape[:2]
         if self.config.dream_target == "state":
@@ -751,7 +764,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
         with torch.no_grad():
             image_map = None
             if DREAM_IMAGE_SOURCE in mods.dream_sources:
-                images = self._take(batch[layout.IMAGE_KEY][:, 1:], rows).flatten(0, 1)
+                images = self._future(batch[layout.IMAGE_KEY], rows, chosen).flatten(0, 1)
                 images = images.float() / 255.0 if images.dtype == torch.uint8 else images
                 image_map = teacher["image_encoder"](images)
             flat_state, flat_mask = state.flatten(0, 1), mask.flatten(0, 1)
@@ -762,7 +775,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
             center = self.dream_centers[name]
             targets = latents - center.mean
             if self.training:
-                center.update(latents[~self._dream_pad(batch, rows)], self.config.dream_center_momentum)
+                valid = ~self._dream_pad(batch, rows)
+                valid = valid if chosen is None else _pick(valid, chosen)
+                center.update(latents[valid], self.config.dream_center_momentum)
             return targets
 
     def _dream_pad(self, batch: dict[str, Tensor], rows: Tensor | None) -> Tensor:
@@ -772,19 +787,29 @@ class MXTPlusPolicy(PreTrainedPolicy):
             pad = pad | self._take(batch[IMAGE_PAD_KEY][:, 1:], rows)
         return pad
 
+    def _chosen_offsets(self, valid: Tensor) -> Tensor | None:
+        """With ``dream_offset_sampling=one`` in training: one offset index per row (n,), drawn uniformly among the
+        row's valid offsets (any, for a row with none: it stays invalid); else None (every offset)."""
+        if not (self.training and self.config.dream_offset_sampling == "one"):
+            return None
+        weights = valid.float() + (~valid.any(1, keepdim=True)).float()
+        return torch.multinomial(weights, 1).squeeze(1)
+
     def _dream_loss(self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None) -> DreamLoss:
         """Per-sample dreaming loss (mean over valid offsets), which samples have a valid offset, and diagnostics."""
         mods = self.embodiment_modules[name]
-        target = self._dream_targets(name, batch, rows)
-        n, k = target.shape[:2]
-        pred = mods.dream_expert(hidden.flatten(1)).view(n, k, -1)
         valid = ~self._dream_pad(batch, rows)
+        chosen = self._chosen_offsets(valid)
+        target = self._dream_targets(name, batch, rows, chosen)
+        pred = mods.dream_expert(hidden.flatten(1)).view(target.shape[0], len(self.config.dream_offsets), -1)
+        if chosen is not None:
+            pred, valid = _pick(pred, chosen), _pick(valid, chosen)
         if self.config.dream_target == "latent":
             per_offset = self._latent_loss(pred, target)
             with torch.no_grad():
                 constant = self._latent_loss(_constant_latent(target[valid]).expand_as(target), target)
         else:
-            mask = self._take(batch[layout.STATE_MASK_KEY][:, 1:], rows)
+            mask = self._future(batch[layout.STATE_MASK_KEY], rows, chosen)
             dims = torch.cat([_slot(mask, mask, s, mods.state_slots[s])[1] for s in mods.dream_state_slots()], -1)
             dims = dims.to(pred.dtype)
             per_offset = _masked_smooth_l1(pred, target, dims)
@@ -926,6 +951,11 @@ class DreamLoss(NamedTuple):
     ok: Tensor
     constant: Tensor
     target_cos: Tensor
+
+
+def _pick(value: Tensor, chosen: Tensor) -> Tensor:
+    """Row i's entry at index ``chosen[i]`` of axis 1 of (n, K, ...): (n, 1, ...)."""
+    return value[torch.arange(value.shape[0], device=value.device), chosen].unsqueeze(1)
 
 
 def _scatter(into: Tensor, rows: Tensor | None, values: Tensor) -> Tensor:

@@ -66,6 +66,8 @@ def test_dreaming_loads_future_observations_and_mxt_does_not():
         ("mxt_plus", {"action_frame": "world"}, "action_frame must be one of"),
         ("mxt", {"action_head": "diffusion"}, "action_head must be one of"),
         ("mxt_plus", {"action_head": "flow", "flow_steps": 0}, "flow_steps must be >= 1"),
+        ("mxt_plus", {"dream_offset_sampling": "last"}, "dream_offset_sampling must be one of"),
+        ("mxt", {"compile_model": True, "compile_mode": "fast"}, "compile_mode must be one of"),
     ],
 )
 def test_bad_settings_fail_with_a_message(policy_type, overrides, message):

@@ -14,7 +14,7 @@ from mxt_testing import build_policy, dataset_meta, training_batches
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import get_embodiment
-from lerobot_egox.policies.modeling_mxt_plus import MXTPlusPolicy, MXTPolicy
+from lerobot_egox.policies.modeling_mxt_plus import COMPILED_METHODS, MXTPlusPolicy, MXTPolicy
 from lerobot_egox.statistics import valid_stats
 
 ATOL = 1e-5
@@ -239,6 +239,61 @@ def test_dreaming_targets_are_centred_by_the_running_teacher_mean(two_embodiment
     policy.eval()
     policy._dream_targets("xarm7", other, rows)
     torch.testing.assert_close(center.mean, expected, atol=ATOL, rtol=0)
+
+
+def test_one_sampled_dream_offset_is_drawn_uniformly_among_the_valid_ones(two_embodiment_dataset):
+    policy = build_policy(two_embodiment_dataset, dream_offset_sampling="one").train()
+    valid = torch.tensor([[True, True]] * 4000 + [[False, True]] * 10 + [[True, False]] * 10 + [[False, False]] * 10)
+    torch.manual_seed(0)
+    chosen = policy._chosen_offsets(valid)
+    assert abs(chosen[:4000].float().mean().item() - 0.5) < 0.03  # both offsets alike
+    assert (chosen[4000:4010] == 1).all() and (chosen[4010:4020] == 0).all()  # never a padded one
+    assert chosen.shape == (valid.shape[0],)
+    assert policy.eval()._chosen_offsets(valid) is None  # evaluation and validation losses use every offset
+    assert build_policy(two_embodiment_dataset).train()._chosen_offsets(valid) is None  # the default: all
+
+
+def test_one_sampled_dream_offset_is_the_loss_of_that_offset_at_a_kth_of_the_teacher_images(two_embodiment_dataset):
+    """With one valid offset per row, the sampled loss is the every-offset loss, row by row, and the teacher
+    encodes one future image per row instead of K."""
+    every = build_policy(two_embodiment_dataset, image_augmentation="none").train()
+    one = build_policy(two_embodiment_dataset, image_augmentation="none", dream_offset_sampling="one").train()
+    one.load_state_dict(every.state_dict())
+    batch = _mixed_batch(every, two_embodiment_dataset)
+    rows = (_ids(batch) == 3).nonzero().squeeze(1)
+    n = rows.shape[0]
+    assert n >= 2
+    only = torch.arange(n) % 2  # the only valid offset of each row: 0, 1, 0, 1, ...
+    for key in (f"{layout.STATE_KEY}_is_pad", f"{layout.IMAGE_KEY}_is_pad"):
+        pad = batch[key].clone()
+        pad[rows, 1:] = torch.nn.functional.one_hot(1 - only, 2).bool()
+        batch[key] = pad
+    hidden = torch.randn(n, every.config.n_output_tokens, every.config.dim_model)
+    seen = []
+    hook = one.teachers["xarm7"]["image_encoder"].register_forward_pre_hook(lambda _, args: seen.append(args[0]))
+    sampled = one._dream_loss("xarm7", hidden, batch, rows)
+    hook.remove()
+    reference = every._dream_loss("xarm7", hidden, batch, rows)
+    assert seen[0].shape[0] == n  # not n * K
+    torch.testing.assert_close(seen[0], batch[layout.IMAGE_KEY][rows, 1 + only], atol=0, rtol=0)
+    assert sampled.ok.all() and reference.ok.all()
+    torch.testing.assert_close(sampled.per_sample, reference.per_sample, atol=ATOL, rtol=0)
+
+
+@pytest.mark.slow  # compiling takes minutes on 2 cores
+def test_compiled_policy_predicts_and_trains_as_the_eager_one(two_embodiment_dataset):
+    eager = build_policy(two_embodiment_dataset, image_augmentation="none")
+    compiled = build_policy(two_embodiment_dataset, image_augmentation="none", compile_model=True)
+    compiled.load_state_dict(eager.state_dict())
+    assert all(hasattr(getattr(compiled, m), "_torchdynamo_orig_callable") for m in COMPILED_METHODS)
+    batch = _mixed_batch(eager, two_embodiment_dataset)
+    torch.testing.assert_close(
+        compiled.eval().predict_action_chunk(batch), eager.eval().predict_action_chunk(batch), atol=ATOL, rtol=0
+    )
+    losses = [policy.train().forward(batch)[0] for policy in (compiled, eager)]
+    torch.testing.assert_close(losses[0], losses[1], atol=ATOL, rtol=0)
+    losses[0].backward()
+    assert compiled.embodiment_modules["xarm7"].image_encoder.proj.weight.grad is not None
 
 
 def test_random_shift_crops_each_image_at_its_own_integer_offset():
