@@ -3,6 +3,8 @@
 Example: ``egox-collect --embodiment=xarm7 --task=sort --variant=id --episodes=10 --root=data/xarm7_sort``.
 Only successful episodes are kept unless ``--keep_failed``; the dataset is written through
 :class:`lerobot_egox.dataset_writer.EgoXDatasetWriter` (atomic: a failed run leaves nothing under ``--root``).
+For the simulated human, ``--retarget_hand=xarm7|g1`` also writes its fingertips retargeted to that robot's hand
+joints into ``ee_joints``, as ``egox-convert --retarget_hand`` does for recorded human data.
 """
 
 from __future__ import annotations
@@ -25,6 +27,18 @@ def slot_values(vector: layout.Vector, values: np.ndarray, sizes: dict[str, int]
     return {slot: split[slot][:size] for slot, size in sizes.items()}
 
 
+def retargeted_ee_joints(frames: list[dict], hand: str) -> tuple[np.ndarray, np.ndarray]:
+    """The ``ee_joints`` slot (N, EE_JOINT_DIM) and its validity for one simulated human episode's ``add_frame``
+    arguments: the fingertips of its state (wrist frame) retargeted to the hand joints of ``hand``."""
+    from lerobot_egox.hand_retargeting import hand_retargeter
+
+    tips = {
+        side: np.stack([frame["state"][f"{side}_ee_keypoints"] for frame in frames]).reshape(len(frames), -1, 3)
+        for side in layout.SIDES
+    }
+    return hand_retargeter(hand).retarget_episode(tips, {side: np.ones(t.shape[:2], bool) for side, t in tips.items()})
+
+
 def collect(
     root: str | Path,
     embodiment: str,
@@ -38,8 +52,10 @@ def collect(
     max_steps: int | None = None,
     repo_id: str | None = None,
     progress: bool = True,
+    retarget_hand: str | None = None,
 ) -> dict:
-    """Record ``episodes`` expert episodes (seeds ``seed``, ``seed + 1``, ...) into an EgoX dataset at ``root``.
+    """Record ``episodes`` expert episodes (seeds ``seed``, ``seed + 1``, ...) into an EgoX dataset at ``root``;
+    with ``retarget_hand`` (the human only), the kept episodes' fingertips also retargeted to that robot's hand.
 
     Returns counts: ``kept``, ``attempts``, ``successes`` and ``frames``. Raises if fewer than ``episodes``
     episodes could be kept within ``max_attempts`` (default ``3 * episodes``).
@@ -48,7 +64,13 @@ def collect(
     from lerobot_egox.envs.egox_env import EgoXEnv
     from lerobot_egox.envs.registration import simulated_task
     from lerobot_egox.envs.rollout import expert_rollout
+    from lerobot_egox.hand_retargeting import RETARGET_HANDS, retarget_settings
 
+    if retarget_hand is not None and (embodiment != "human" or retarget_hand not in RETARGET_HANDS):
+        raise ValueError(
+            f"--retarget_hand retargets the human's hands onto a robot hand of {list(RETARGET_HANDS)}; got "
+            f"--retarget_hand={retarget_hand} for --embodiment={embodiment}"
+        )
     env = EgoXEnv(embodiment, task, variant, image_size=image_size)
     spec = env.robot.spec
     state_sizes = spec.slot_sizes(layout.STATE_KEY)
@@ -57,6 +79,7 @@ def collect(
     max_attempts = max_attempts or 3 * episodes
     counts = {"kept": 0, "attempts": 0, "successes": 0, "frames": 0}
     settings = {"embodiment": embodiment, "task": task, "variant": variant, "seed": seed, "keep_failed": keep_failed}
+    settings |= retarget_settings(retarget_hand)
     writer = EgoXDatasetWriter(root, repo_id=repo_id, image_size=image_size, source="egox-collect", settings=settings)
     bar = tqdm(total=episodes, desc=f"{embodiment}/{task}/{variant}", unit="episode", disable=not progress)
     with writer:
@@ -68,25 +91,30 @@ def collect(
                 )
             episode_seed = seed + counts["attempts"]
             counts["attempts"] += 1
-            frames, info = 0, {}
+            frames, info = [], {}
             for step in expert_rollout(env, episode_seed, steps):
-                writer.add_frame(
-                    embodiment=embodiment,
-                    image=step.observation["pixels"]["main"],
-                    task=env.task_description,
-                    state=slot_values(layout.STATE, step.observation["agent_pos"], state_sizes),
-                    action=slot_values(layout.ACTION, step.action, action_sizes),
+                frames.append(
+                    {
+                        "embodiment": embodiment,
+                        "image": step.observation["pixels"]["main"],
+                        "task": env.task_description,
+                        "state": slot_values(layout.STATE, step.observation["agent_pos"], state_sizes),
+                        "action": slot_values(layout.ACTION, step.action, action_sizes),
+                    }
                 )
-                frames += 1
                 info = step.info
             counts["successes"] += bool(info["is_success"])
             if info["is_success"] or keep_failed:
-                counts["frames"] += frames
+                if retarget_hand is not None:
+                    ee_joints, valid = retargeted_ee_joints(frames, retarget_hand)
+                    for frame, values, ok in zip(frames, ee_joints, valid, strict=True):
+                        frame["state"]["ee_joints"], frame["state_valid"] = values, {"ee_joints": ok}
+                for frame in frames:
+                    writer.add_frame(**frame)
+                counts["frames"] += len(frames)
                 writer.save_episode()
                 counts["kept"] += 1
                 bar.update(1)
-            else:
-                writer.discard_episode()
             bar.set_postfix(success=f"{counts['successes']}/{counts['attempts']}")
     bar.close()
     env.close()
@@ -95,6 +123,7 @@ def collect(
 
 def main(argv: list[str] | None = None) -> int:
     from lerobot_egox.envs.registration import EMBODIMENTS, TASKS, VARIANTS
+    from lerobot_egox.hand_retargeting import RETARGET_HANDS
 
     parser = argparse.ArgumentParser(prog="egox-collect", description=__doc__.split("\n\n")[0])
     parser.add_argument("--embodiment", required=True, choices=list(EMBODIMENTS))
@@ -123,6 +152,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     add_flag(parser, "--max_attempts", deprecated="--max-attempts", type=int, help="default: 3 x --episodes")
     add_flag(parser, "--max_steps", deprecated="--max-steps", type=int, help="default: the task's episode length")
+    parser.add_argument(
+        "--retarget_hand",
+        choices=RETARGET_HANDS,
+        help="human only: also write the fingertips retargeted to this robot's hand joints (ee_joints)",
+    )
     args = parser.parse_args(argv)
     quiet_library_output()
     counts = collect(
@@ -137,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         max_attempts=args.max_attempts,
         max_steps=args.max_steps,
         repo_id=args.repo_id,
+        retarget_hand=args.retarget_hand,
     )
     print(
         f"{args.root}: kept {counts['kept']} episodes ({counts['frames']} frames); expert success "

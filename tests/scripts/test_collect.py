@@ -53,3 +53,36 @@ def test_successful_expert_episode_is_kept(tmp_path):
     counts = collect(root, "xarm7", "sort", episodes=1, seed=1, progress=False)
     assert counts["kept"] == 1 and counts["successes"] == 1 and counts["frames"] > 50
     assert validate_dataset(root) == []
+
+
+def test_retarget_hand_writes_the_human_fingertips_as_the_robot_hand_joints(tmp_path):
+    """The kept episode's ee_joints are the retargeting of its own stored fingertips, valid on the robot hand's
+    joints only, and the settings name the hand."""
+    import json
+
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_egox.embodiments import get_embodiment
+    from lerobot_egox.hand_retargeting import hand_retargeter
+
+    root = tmp_path / "human_xarm7"
+    collect(root, "human", "sort", episodes=1, max_steps=30, keep_failed=True, progress=False, retarget_hand="xarm7")
+    assert validate_dataset(root) == []
+    frames = LeRobotDataset("local/human_xarm7", root=root).hf_dataset.with_format("numpy")
+    state, mask = np.stack(frames[layout.STATE_KEY]), np.stack(frames[layout.STATE_MASK_KEY])
+    ee_joints, right_tips = (layout.STATE.offsets[slot] for slot in ("ee_joints", "right_ee_keypoints"))
+    joints = len(get_embodiment("xarm7").ee_joint_names)
+    assert mask[:, ee_joints][:, :joints].all() and not mask[:, ee_joints][:, joints:].any()
+    tips = {"right": state[:, right_tips].reshape(len(state), 5, 3)}
+    expected, _ = hand_retargeter("xarm7").retarget_episode(tips, {"right": np.ones((len(state), 5), bool)})
+    np.testing.assert_allclose(state[:, ee_joints][:, :joints], expected[:, :joints], atol=1e-3)
+    assert np.ptp(state[:, ee_joints][:, :joints], axis=0).max() > 0.01  # the fingers move
+    settings = json.loads((root / "meta" / "egox.json").read_text())
+    assert "xarm7" in json.dumps(settings)
+
+
+def test_retarget_hand_is_for_the_human_only(tmp_path):
+    with pytest.raises(ValueError, match="retargets the human's hands"):
+        collect(tmp_path / "x", "xarm7", "sort", episodes=1, max_steps=3, progress=False, retarget_hand="g1")
+    assert not (tmp_path / "x").exists()
