@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import math
+import types
 from collections import deque
 from typing import Any, NamedTuple
 
@@ -59,8 +60,11 @@ IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
 STATE_PAD_KEY = f"{layout.STATE_KEY}_is_pad"
 ACTION_PAD_KEY = f"{layout.ACTION_KEY}_is_pad"
 INDEX_KEY = "index"
-# What compile_model compiles: the per-embodiment parts; batch parsing (a host sync per batch) stays eager.
-COMPILED_METHODS = ("_tokenize", "_trunk", "_predict", "_dream_loss")
+# What compile_model compiles: the per-embodiment tokenizers, trunk and experts; batch parsing (a host sync per
+# batch) and the losses (boolean indexing, random draws) stay eager.
+COMPILED_METHODS = ("_tokenize", "_trunk", "_predict")
+# Compiled versions dynamo keeps per method and embodiment: training and inference, static and dynamic batch size.
+COMPILED_VERSIONS_PER_EMBODIMENT = 4
 
 
 class SmallCNN(nn.Module):
@@ -457,11 +461,24 @@ class MXTPlusPolicy(PreTrainedPolicy):
         if dataset_stats is not None:
             self.set_embodiment_stats(dataset_stats)
         if config.compile_model:
-            for method in COMPILED_METHODS:
-                setattr(self, method, torch.compile(getattr(self, method), mode=config.compile_mode))
+            self._compile()
         self.reset()
 
     # ----- set-up -------------------------------------------------------------------------------------------------
+
+    def _compile(self) -> None:
+        """``torch.compile`` the methods of :data:`COMPILED_METHODS`. Dynamo compiles one version of each per
+        embodiment (the modules differ) and grad mode, and keeps at most ``recompile_limit`` versions of a function
+        per process (8 by default; more fall back to eager silently), so the limit is raised to what this policy
+        needs: every embodiment compiled, also for a second policy of the same class in the process."""
+        from torch._dynamo import config as dynamo_config
+
+        needed = 2 * COMPILED_VERSIONS_PER_EMBODIMENT * len(self.config.embodiments)
+        dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, needed)
+        for method in COMPILED_METHODS:
+            # Bound as a method (not a closure over self), so that a deep copy of the policy runs its own modules.
+            compiled = torch.compile(getattr(type(self), method), mode=self.config.compile_mode)
+            setattr(self, method, types.MethodType(compiled, self))
 
     def _check_offsets(self, dataset_meta: Any) -> None:
         lengths = dataset_meta.episodes["length"] if dataset_meta.episodes is not None else []
@@ -796,27 +813,31 @@ class MXTPlusPolicy(PreTrainedPolicy):
         return torch.multinomial(weights, 1).squeeze(1)
 
     def _dream_loss(self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None) -> DreamLoss:
-        """Per-sample dreaming loss (mean over valid offsets), which samples have a valid offset, and diagnostics."""
+        """Per-sample dreaming loss (mean over valid offsets), which samples have a valid offset, and diagnostics.
+        An offset is valid inside the episode and, for ``dream_target=state``, with a valid dreamed dimension."""
         mods = self.embodiment_modules[name]
         valid = ~self._dream_pad(batch, rows)
+        dims = None
+        if self.config.dream_target == "state":
+            mask = self._future(batch[layout.STATE_MASK_KEY], rows, None)
+            dims = torch.cat([_slot(mask, mask, s, mods.state_slots[s])[1] for s in mods.dream_state_slots()], -1)
+            dims = dims.to(hidden.dtype)
+            valid = valid & (dims.sum(-1) > 0)
         chosen = self._chosen_offsets(valid)
         target = self._dream_targets(name, batch, rows, chosen)
         pred = mods.dream_expert(hidden.flatten(1)).view(target.shape[0], len(self.config.dream_offsets), -1)
         if chosen is not None:
             pred, valid = _pick(pred, chosen), _pick(valid, chosen)
-        if self.config.dream_target == "latent":
+            dims = None if dims is None else _pick(dims, chosen)
+        if dims is None:
             per_offset = self._latent_loss(pred, target)
             with torch.no_grad():
                 constant = self._latent_loss(_constant_latent(target[valid]).expand_as(target), target)
         else:
-            mask = self._future(batch[layout.STATE_MASK_KEY], rows, chosen)
-            dims = torch.cat([_slot(mask, mask, s, mods.state_slots[s])[1] for s in mods.dream_state_slots()], -1)
-            dims = dims.to(pred.dtype)
             per_offset = _masked_smooth_l1(pred, target, dims)
             with torch.no_grad():
                 mean = (target * dims)[valid].sum(0) / dims[valid].sum(0).clamp_min(1.0)
                 constant = _masked_smooth_l1(mean.expand_as(target), target, dims)
-            valid = valid & (dims.sum(-1) > 0)
         count = valid.sum(1)
         per_sample = (per_offset * valid).sum(1) / count.clamp_min(1)
         constant_sample = (constant * valid).sum(1) / count.clamp_min(1)

@@ -280,12 +280,28 @@ def test_one_sampled_dream_offset_is_the_loss_of_that_offset_at_a_kth_of_the_tea
     torch.testing.assert_close(sampled.per_sample, reference.per_sample, atol=ATOL, rtol=0)
 
 
+def test_state_dreaming_draws_only_offsets_with_a_valid_dreamed_dimension(two_embodiment_dataset):
+    policy = build_policy(two_embodiment_dataset, dream_target="state", dream_offset_sampling="one").train()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    rows = (_ids(batch) == 3).nonzero().squeeze(1)
+    for key in (f"{layout.STATE_KEY}_is_pad", f"{layout.IMAGE_KEY}_is_pad"):
+        batch[key] = torch.zeros_like(batch[key])
+    mask = batch[layout.STATE_MASK_KEY].clone()
+    for slot in ("robot_joints", "ee_joints"):
+        mask[rows, 1, layout.STATE.offsets[slot]] = 0.0  # nothing to dream at the first offset
+    batch[layout.STATE_MASK_KEY] = mask
+    hidden = torch.randn(rows.shape[0], policy.config.n_output_tokens, policy.config.dim_model)
+    for _ in range(8):
+        assert policy._dream_loss("xarm7", hidden, batch, rows).ok.all()
+
+
 @pytest.mark.slow  # compiling takes minutes on 2 cores
 def test_compiled_policy_predicts_and_trains_as_the_eager_one(two_embodiment_dataset):
     eager = build_policy(two_embodiment_dataset, image_augmentation="none")
     compiled = build_policy(two_embodiment_dataset, image_augmentation="none", compile_model=True)
     compiled.load_state_dict(eager.state_dict())
     assert all(hasattr(getattr(compiled, m), "_torchdynamo_orig_callable") for m in COMPILED_METHODS)
+    assert torch._dynamo.config.recompile_limit >= 2 * 4 * len(compiled.config.embodiments)  # no silent eager
     batch = _mixed_batch(eager, two_embodiment_dataset)
     torch.testing.assert_close(
         compiled.eval().predict_action_chunk(batch), eager.eval().predict_action_chunk(batch), atol=ATOL, rtol=0
@@ -294,6 +310,11 @@ def test_compiled_policy_predicts_and_trains_as_the_eager_one(two_embodiment_dat
     torch.testing.assert_close(losses[0], losses[1], atol=ATOL, rtol=0)
     losses[0].backward()
     assert compiled.embodiment_modules["xarm7"].image_encoder.proj.weight.grad is not None
+    # A deep copy runs its own modules, not the original's.
+    copied = copy.deepcopy(compiled).eval()
+    with torch.no_grad():
+        copied.embodiment_modules["xarm7"].image_encoder.proj.weight.mul_(2.0)
+    assert not torch.allclose(copied.predict_action_chunk(batch), compiled.eval().predict_action_chunk(batch))
 
 
 def test_random_shift_crops_each_image_at_its_own_integer_offset():

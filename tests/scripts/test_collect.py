@@ -78,8 +78,9 @@ def test_retarget_hand_writes_the_human_fingertips_as_the_robot_hand_joints(tmp_
     expected, _ = hand_retargeter("xarm7").retarget_episode(tips, {"right": np.ones((len(state), 5), bool)})
     np.testing.assert_allclose(state[:, ee_joints][:, :joints], expected[:, :joints], atol=1e-3)
     assert np.ptp(state[:, ee_joints][:, :joints], axis=0).max() > 0.01  # the fingers move
-    settings = json.loads((root / "meta" / "egox.json").read_text())
-    assert "xarm7" in json.dumps(settings)
+    settings = json.loads((root / "meta" / "egox.json").read_text())["sources"][0]["settings"]
+    assert settings["retarget_hand"] == "xarm7"
+    assert settings["retarget_ee_joint_names"] == list(get_embodiment("xarm7").ee_joint_names)
 
 
 def test_retarget_hand_is_for_the_human_only(tmp_path):
