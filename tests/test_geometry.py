@@ -114,6 +114,29 @@ def test_elementary_rotations_and_slerp():
     assert np.allclose(geometry.slerp(r0, r1, 0.0), r0) and np.allclose(geometry.slerp(r0, r1, 1.0), r1)
 
 
+def test_rotations_agree_with_scipy():
+    """The rotation conversions are written out (so that expert replays stay bit-identical; scipy's differ from them
+    by an ulp, which Scoop's particle contacts turn into different outcomes) and checked against scipy's Rotation."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    rng = np.random.default_rng(0)
+    angles = rng.uniform(-np.pi, np.pi, 200)
+    for rot, axis in ((geometry.rot_x, "x"), (geometry.rot_y, "y"), (geometry.rot_z, "z")):
+        np.testing.assert_allclose(rot(angles), Rotation.from_euler(axis, angles[:, None]).as_matrix(), atol=1e-12)
+    quat = rng.normal(size=(200, 4))
+    reference = Rotation.from_quat(quat[:, [1, 2, 3, 0]])
+    np.testing.assert_allclose(geometry.matrix_from_quat(quat), reference.as_matrix(), atol=1e-12)
+    expected = reference.as_quat(canonical=True)[:, [3, 0, 1, 2]]
+    expected *= np.where(expected[:, :1] < 0, -1.0, 1.0)  # w >= 0
+    np.testing.assert_allclose(geometry.quat_from_matrix(reference.as_matrix()), expected, atol=1e-12)
+    matrices = reference.as_matrix()
+    for i, fraction in enumerate(rng.uniform(0, 1, 50)):
+        pair = Rotation.from_matrix(matrices[i : i + 2])
+        np.testing.assert_allclose(
+            geometry.slerp(matrices[i], matrices[i + 1], fraction), Slerp([0, 1], pair)(fraction).as_matrix(), atol=1e-9
+        )
+
+
 @given(quats)
 def test_rot6d_of_every_rotation_is_not_degenerate(quat):
     rot6d = geometry.rot6d_from_matrix(geometry.matrix_from_quat(quat))
