@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_envs.py                      # everything, 50 expert seeds per cell
     .venv/bin/python benchmarks/bench_envs.py --only speed --steps 200
     .venv/bin/python benchmarks/bench_envs.py --only experts --seeds 10 --workers 2 --json out.json
+    .venv/bin/python benchmarks/bench_envs.py --compare before.json after.json   # expert rows that differ
 
 Expert success: seeds 0..N-1 per (embodiment, task, variant), the env's default episode length, success and
 the mean final score. Speed: a scripted expert drives the env (so contacts happen), timed over ``--steps`` steps.
@@ -81,6 +82,24 @@ def bench_collect(embodiment: str, task: str, episodes: int) -> tuple[float, int
     return counts["frames"] / elapsed, counts["frames"]
 
 
+def expert_differences(before: dict, after: dict) -> list[str]:
+    """The expert rows of two ``--json`` outputs that differ in success, failed seeds, mean score or mean steps,
+    one line each (rows only one of them has included); empty when every row is identical."""
+    lines = []
+    old, new = before.get("experts", {}), after.get("experts", {})
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if a is None or b is None:
+            lines.append(f"{key}: only in {'the second' if a is None else 'the first'}")
+        elif a != b:
+            lines.append(
+                f"{key}: {a['success']}/{a['episodes']} score {a['mean_score']:.5f} steps {a['mean_steps']:.2f} -> "
+                f"{b['success']}/{b['episodes']} score {b['mean_score']:.5f} steps {b['mean_steps']:.2f}; failed seeds "
+                f"{a['failed_seeds']} -> {b['failed_seeds']}"
+            )
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", choices=["speed", "collect", "experts"], default=None)
@@ -92,7 +111,19 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=50, help="expert episodes per (embodiment, task, variant)")
     parser.add_argument("--workers", type=int, default=2, help="processes for the expert episodes (<= 2 here)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this file")
+    parser.add_argument(
+        "--compare",
+        type=Path,
+        nargs=2,
+        metavar=("BEFORE", "AFTER"),
+        help="print the expert rows of two --json outputs that differ, run nothing",
+    )
     args = parser.parse_args()
+    if args.compare:
+        before, after = (json.loads(path.read_text()) for path in args.compare)
+        differences = expert_differences(before, after)
+        print("\n".join(differences) if differences else f"all {len(before.get('experts', {}))} expert rows identical")
+        return
     results: dict = {"cpu_count": os.cpu_count()}
 
     if args.only in (None, "speed"):

@@ -5,7 +5,8 @@ All functions are NumPy, batched over leading dimensions. Homogeneous transforms
 is the first two columns of the rotation matrix, column 0 then column 1 (Zhou et al., 2019). The rotation
 conversions and slerp are written out rather than taken from scipy's ``Rotation``, which the tests check them
 against: scipy's results differ from these by an ulp, and the Scoop experts' particle contacts turn an ulp into
-different episodes (6 of the 24 rows of the 50-seed expert table), while replays must stay bit-identical.
+different episodes (10 of the 24 rows of the 50-seed expert table differ, 4 in the success count by 1 or 2 of
+50), while replays must stay bit-identical.
 """
 
 from __future__ import annotations
