@@ -763,11 +763,17 @@ class MXTPlusPolicy(PreTrainedPolicy):
         return future if chosen is None else _pick(future, chosen)
 
     def _dream_targets(
-        self, name: str, batch: dict[str, Tensor], rows: Tensor | None, chosen: Tensor | None = None
+        self,
+        name: str,
+        batch: dict[str, Tensor],
+        rows: Tensor | None,
+        chosen: Tensor | None = None,
+        valid: Tensor | None = None,
     ) -> Tensor:
         """Targets at every offset, or at the ``chosen`` one per row: centred EMA-teacher latents (n, K, d) or
         normalised future joint states (n, K, D). Latents are centred by the running centre (0 before the first
-        training step), which the teacher's raw latents of the unpadded offsets then move, in training."""
+        training step), which the teacher's raw latents of the ``valid`` offsets (default: the unpadded ones) then
+        move, in training."""
         mods = self.embodiment_modules[name]
         norm = mods.normalizer
         state = self._future(batch[layout.STATE_KEY], rows, chosen)
@@ -792,8 +798,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
             center = self.dream_centers[name]
             targets = latents - center.mean
             if self.training:
-                valid = ~self._dream_pad(batch, rows)
-                valid = valid if chosen is None else _pick(valid, chosen)
+                if valid is None:
+                    valid = ~self._dream_pad(batch, rows)
+                    valid = valid if chosen is None else _pick(valid, chosen)
                 center.update(latents[valid], self.config.dream_center_momentum)
             return targets
 
@@ -824,10 +831,12 @@ class MXTPlusPolicy(PreTrainedPolicy):
             dims = dims.to(hidden.dtype)
             valid = valid & (dims.sum(-1) > 0)
         chosen = self._chosen_offsets(valid)
-        target = self._dream_targets(name, batch, rows, chosen)
+        if chosen is not None:
+            valid = _pick(valid, chosen)
+        target = self._dream_targets(name, batch, rows, chosen, valid)
         pred = mods.dream_expert(hidden.flatten(1)).view(target.shape[0], len(self.config.dream_offsets), -1)
         if chosen is not None:
-            pred, valid = _pick(pred, chosen), _pick(valid, chosen)
+            pred = _pick(pred, chosen)
             dims = None if dims is None else _pick(dims, chosen)
         if dims is None:
             per_offset = self._latent_loss(pred, target)
