@@ -15,6 +15,7 @@ import numpy as np
 
 from lerobot_egox import layout
 
+HUMAN = "human"  # the embodiment of human demonstrations
 BIMANUAL = "bimanual"
 RIGHT = "right"
 LEFT = "left"
@@ -137,7 +138,7 @@ EMBODIMENTS: dict[str, EmbodimentSpec] = {
     spec.name: spec
     for spec in (
         EmbodimentSpec(
-            name="human",
+            name=HUMAN,
             id=0,
             handedness=BIMANUAL,
             keypoint_names=_FINGERTIPS,

@@ -38,10 +38,9 @@ from scipy.optimize import least_squares
 from scipy.signal import butter, filtfilt
 
 from lerobot_egox import layout
-from lerobot_egox.embodiments import EMBODIMENTS, get_embodiment
+from lerobot_egox.embodiments import EMBODIMENTS, HUMAN, get_embodiment
 
 RETARGET_HANDS = ("g1", "xarm7")
-HUMAN = "human"
 RESIDUAL_UNIT = 1e-3  # metres: the solver's residuals are in millimetres, so its tolerances suit hand sizes
 TEMPORAL_WEIGHT = 1.0  # millimetres of fingertip error that one radian of joint motion between frames costs
 SMOOTHING_CUTOFF = 4.0  # Hz at the EgoX frame rate: finger motions of a quarter second pass, tracking jitter not

@@ -6,7 +6,8 @@ Per embodiment ``e`` the policy owns (in ``self.embodiment_modules[e]``):
   aggregation to ``n_image_tokens`` tokens;
 - one tokenizer per state slot the embodiment has: a per-dimension MLP (each dimension's value becomes a feature
   vector, plus a learned dimension embedding) -> cross-attention aggregation to ``n_state_tokens`` tokens, with
-  masked dimensions excluded by a boolean key-padding mask;
+  masked dimensions excluded by a boolean key-padding mask (the human's ``ee_joints``, retargeted to a robot hand,
+  are read by that robot's tokenizer with ``human_hand_tokenizer``, ``lerobot_egox.policies.human_hand``);
 - the embodiment tokenizer ``A_e``: one-query cross-attention over the dreaming sources' features (image features,
   ``robot_joints``, ``ee_joints``, each plus a learned source embedding) giving one embodiment latent, which also
   enters the trunk as a token;
@@ -42,7 +43,7 @@ from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
 
 from lerobot_egox import layout
 from lerobot_egox.egox_meta import read_data_tables
-from lerobot_egox.embodiments import EmbodimentSpec, embodiment_by_id, get_embodiment
+from lerobot_egox.embodiments import HUMAN, EmbodimentSpec, embodiment_by_id, get_embodiment
 from lerobot_egox.policies.action_frames import ChunkFrame, chunk_relative_stats
 from lerobot_egox.policies.action_masks import ChunkActionMasks
 from lerobot_egox.policies.configuration_mxt_plus import (
@@ -52,6 +53,7 @@ from lerobot_egox.policies.configuration_mxt_plus import (
     MXTPlusConfig,
 )
 from lerobot_egox.policies.flow_head import FlowMatchingExpert
+from lerobot_egox.policies.human_hand import check_human_hand
 from lerobot_egox.policies.model_card import policy_model_card
 from lerobot_egox.policies.token_group import TokenGroup
 from lerobot_egox.statistics import embodiment_stats, embodiments_in_stats, frame_count, valid_stats
@@ -60,6 +62,7 @@ IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
 STATE_PAD_KEY = f"{layout.STATE_KEY}_is_pad"
 ACTION_PAD_KEY = f"{layout.ACTION_KEY}_is_pad"
 INDEX_KEY = "index"
+HAND_JOINTS_SLOT = "ee_joints"  # the state slot of hand joints, which a human episode may carry retargeted
 # What compile_model compiles: the per-embodiment tokenizers, trunk and experts; batch parsing (a host sync per
 # batch) and the losses (boolean indexing, random draws) stay eager.
 COMPILED_METHODS = ("_tokenize", "_trunk", "_predict")
@@ -439,6 +442,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
             if dataset_meta is not None:
                 self.chunk_relative_stats = chunk_relative_stats(dataset_meta.root, config.chunk_size)
         self.embodiment_modules = nn.ModuleDict({name: EmbodimentModules(self.specs[name], config) for name in names})
+        self.state_tokenizer_owners = self._state_tokenizer_owners()
+        if dataset_meta is not None and HUMAN in names:
+            check_human_hand(dataset_meta.root, config.human_hand_tokenizer)
         self.n_tokens_per_slot = config.n_state_tokens
         self.n_tokens = config.n_image_tokens + len(layout.STATE.slots) * config.n_state_tokens
         self.n_tokens += 1 if config.embodiment_token else 0
@@ -480,6 +486,21 @@ class MXTPlusPolicy(PreTrainedPolicy):
             compiled = torch.compile(getattr(type(self), method), mode=self.config.compile_mode)
             setattr(self, method, types.MethodType(compiled, self))
 
+    def _state_tokenizer_owners(self) -> dict[str, dict[str, str]]:
+        """Embodiment -> state slot -> the embodiment whose tokenizer reads it: its own for the slots it has, and
+        the ``human_hand_tokenizer`` robot's for the human's retargeted ``ee_joints``."""
+        owners = {name: dict.fromkeys(mods.state_slots, name) for name, mods in self.embodiment_modules.items()}
+        hand = self.config.human_hand_tokenizer
+        if hand is not None and HUMAN in owners:
+            if hand not in owners:
+                raise ValueError(
+                    f"--policy.human_hand_tokenizer={hand} reads the human's hand joints with {hand}'s ee_joints "
+                    f"tokenizer, but the policy's embodiments {list(owners)} lack {hand}: add it to the training "
+                    f"data or to --policy.embodiments"
+                )
+            owners[HUMAN][HAND_JOINTS_SLOT] = hand
+        return owners
+
     def _check_offsets(self, dataset_meta: Any) -> None:
         lengths = dataset_meta.episodes["length"] if dataset_meta.episodes is not None else []
         longest = max(lengths, default=0)
@@ -503,9 +524,21 @@ class MXTPlusPolicy(PreTrainedPolicy):
             self.embodiment_modules[name].normalizer.set_stats(dataset_stats, name)
             if self.chunk_frames is not None:
                 self._set_chunk_relative_stats(name)
+        self._share_hand_stats()
         self.mixture_weights = mixture_weights(
             {name: frame_count(dataset_stats, name) for name in names}, self.config.mixture_balance
         )
+
+    def _share_hand_stats(self) -> None:
+        """Normalise the human's retargeted ``ee_joints`` with the statistics of the robot whose tokenizer reads them
+        (where that robot has statistics; else the human's own stay)."""
+        owner = self.state_tokenizer_owners.get(HUMAN, {}).get(HAND_JOINTS_SLOT, HUMAN)
+        if owner == HUMAN or not bool(self.embodiment_modules[owner].normalizer.has_stats):
+            return
+        robot, human = self.embodiment_modules[owner].normalizer, self.embodiment_modules[HUMAN].normalizer
+        span = layout.STATE.offsets[HAND_JOINTS_SLOT]
+        human.state_mean[span] = robot.state_mean[span]
+        human.state_std[span] = robot.state_std[span]
 
     def _set_chunk_relative_stats(self, name: str) -> None:
         """Normalise the EE-pose actions of ``name`` with the statistics of its chunk-relative targets."""
@@ -595,17 +628,19 @@ class MXTPlusPolicy(PreTrainedPolicy):
         image_map = mods.image_encoder(images)
         groups = [TokenGroup.of(mods.image_aggregator(mods.image_encoder.tokens(image_map)))]
         sources: dict[str, tuple[Tensor, Tensor | None]] = {DREAM_IMAGE_SOURCE: (image_map, None)}
+        owners = self.state_tokenizer_owners[name]
         for slot in layout.STATE.slots:
-            if slot.name not in mods.state_slots:
+            if slot.name not in owners:
                 groups.append(TokenGroup.absent(n, k, d, like=images))
                 continue
-            values, valid = _slot(state, mask, slot.name, mods.state_slots[slot.name])
+            tokenizer = self.embodiment_modules[owners[slot.name]]
+            values, valid = _slot(state, mask, slot.name, tokenizer.state_slots[slot.name])
             any_valid = valid.any(-1)
             # A row with no valid dimension attends to its zeros (finite); its tokens are then dropped.
             padding = ~valid & any_valid.unsqueeze(-1)
-            feats = mods.state_encoders[slot.name](values)
+            feats = tokenizer.state_encoders[slot.name](values)
             sources[slot.name] = (feats, valid)
-            groups.append(TokenGroup.of(mods.state_aggregators[slot.name](feats, padding), any_valid))
+            groups.append(TokenGroup.of(tokenizer.state_aggregators[slot.name](feats, padding), any_valid))
         if self.config.embodiment_token:
             if mods.embodiment_tokenizer is None:
                 groups.append(TokenGroup.absent(n, 1, d, like=images))

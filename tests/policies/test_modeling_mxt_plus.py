@@ -811,3 +811,57 @@ def test_dream_gives_the_dreams_and_targets_the_dreaming_loss_compares(policy, b
     assert policy.forward(one)[1]["dream_loss"] == pytest.approx(expected, rel=1e-5)
     mxt = build_policy(two_embodiment_dataset, "mxt").eval()
     assert mxt.dream(frame(0)) is None, "MXT does not dream"
+
+
+HUMAN_XARM7 = "local/human_xarm7"
+
+
+def _human_rows_batch(policy, root) -> dict:
+    batch = next(b for b in training_batches(policy, root, 12, HUMAN_XARM7) if _ids(b).unique().numel() == 2)
+    return {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}
+
+
+def test_the_humans_retargeted_hand_joints_are_read_by_the_robots_tokenizer(retargeted_human_xarm7_dataset, tmp_path):
+    root = retargeted_human_xarm7_dataset
+    policy = build_policy(root, repo_id=HUMAN_XARM7, human_hand_tokenizer="xarm7").eval()
+    ignoring = build_policy(root, repo_id=HUMAN_XARM7).eval()
+    batch = _human_rows_batch(policy, root)
+    human = _ids(batch) == 0
+    hand = _slot_dims("ee_joints", "xarm7")
+    assert (batch[layout.STATE_MASK_KEY][human][..., hand] > 0).all(), "the fixture's human rows carry the hand"
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed[layout.STATE_KEY][human, :, hand.start] += 1.0
+    for reader, reads in ((policy, True), (ignoring, False)):
+        before, after = reader.predict_action_chunk(batch), reader.predict_action_chunk(changed)
+        assert torch.allclose(before[human], after[human], atol=ATOL) != reads
+        torch.testing.assert_close(before[~human], after[~human], atol=ATOL, rtol=0)
+
+    # It is xArm7's own tokenizer that reads them, so human data trains it.
+    policy.train()
+    human_only = _rows(batch, human.nonzero().squeeze(1))
+    policy.forward(human_only)[0].backward()
+    xarm7 = policy.embodiment_modules["xarm7"]
+    assert xarm7.state_encoders["ee_joints"].scale.grad.abs().sum() > 0
+    assert xarm7.image_encoder.proj.weight.grad is None
+    # One joint angle is one input whoever made it: the human's hand is normalised with xArm7's statistics.
+    norms = {name: policy.embodiment_modules[name].normalizer for name in ("human", "xarm7")}
+    span = layout.STATE.offsets["ee_joints"]
+    torch.testing.assert_close(norms["human"].state_mean[span], norms["xarm7"].state_mean[span])
+    torch.testing.assert_close(norms["human"].state_std[span], norms["xarm7"].state_std[span])
+    assert not torch.allclose(
+        ignoring.embodiment_modules["human"].normalizer.state_mean[span], norms["xarm7"].state_mean[span]
+    )
+
+    policy.eval().save_pretrained(tmp_path)
+    loaded = MXTPlusPolicy.from_pretrained(tmp_path).eval()
+    assert loaded.config.human_hand_tokenizer == "xarm7"
+    torch.testing.assert_close(loaded.predict_action_chunk(changed), policy.predict_action_chunk(changed))
+
+
+def test_human_hand_tokenizer_must_name_the_datas_retargeted_hand(retargeted_human_xarm7_dataset, human_z1_dataset):
+    with pytest.raises(ValueError, match=r"retargeted to \['xarm7'\]"):
+        build_policy(retargeted_human_xarm7_dataset, repo_id=HUMAN_XARM7, human_hand_tokenizer="g1", embodiments=["g1"])
+    with pytest.raises(ValueError, match=r"no source .* retargeted any"):
+        build_policy(human_z1_dataset, repo_id="local/human_z1", human_hand_tokenizer="xarm7", embodiments=["xarm7"])
+    with pytest.raises(ValueError, match="lack g1"):
+        build_policy(retargeted_human_xarm7_dataset, repo_id=HUMAN_XARM7, human_hand_tokenizer="g1")
