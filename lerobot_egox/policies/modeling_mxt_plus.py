@@ -443,7 +443,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 self.chunk_relative_stats = chunk_relative_stats(dataset_meta.root, config.chunk_size)
         self.embodiment_modules = nn.ModuleDict({name: EmbodimentModules(self.specs[name], config) for name in names})
         self.state_tokenizer_owners = self._state_tokenizer_owners()
-        if dataset_meta is not None and HUMAN in names:
+        if dataset_meta is not None and HUMAN in embodiments_in_stats(dataset_stats or {}):
             check_human_hand(dataset_meta.root, config.human_hand_tokenizer)
         self.n_tokens_per_slot = config.n_state_tokens
         self.n_tokens = config.n_image_tokens + len(layout.STATE.slots) * config.n_state_tokens

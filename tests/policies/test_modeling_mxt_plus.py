@@ -858,6 +858,27 @@ def test_the_humans_retargeted_hand_joints_are_read_by_the_robots_tokenizer(reta
     torch.testing.assert_close(loaded.predict_action_chunk(changed), policy.predict_action_chunk(changed))
 
 
+def test_a_policy_reading_human_hands_finetunes_on_robot_data(
+    retargeted_human_xarm7_dataset, z1_xarm7_dataset, tmp_path
+):
+    """As lerobot-train --policy.path does: the finetuning data has no human episodes, and needs none."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_policy
+
+    root = retargeted_human_xarm7_dataset
+    build_policy(root, repo_id=HUMAN_XARM7, human_hand_tokenizer="xarm7").save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path)
+    config.pretrained_path = tmp_path
+    tuned = make_policy(config, ds_meta=dataset_meta(z1_xarm7_dataset, "local/z1_xarm7"))
+    assert tuned.config.embodiments == ["human", "xarm7", "z1"]
+    span = layout.STATE.offsets["ee_joints"]
+    norms = {name: tuned.embodiment_modules[name].normalizer for name in ("human", "xarm7")}
+    # The new xArm7 statistics are the human hand's too.
+    torch.testing.assert_close(norms["human"].state_std[span], norms["xarm7"].state_std[span])
+    expected = valid_stats(dataset_meta(z1_xarm7_dataset, "local/z1_xarm7").stats, layout.STATE_KEY, "xarm7")
+    torch.testing.assert_close(norms["human"].state_std[span], torch.as_tensor(expected["std"])[span])
+
+
 def test_human_hand_tokenizer_must_name_the_datas_retargeted_hand(retargeted_human_xarm7_dataset, human_z1_dataset):
     with pytest.raises(ValueError, match=r"retargeted to \['xarm7'\]"):
         build_policy(retargeted_human_xarm7_dataset, repo_id=HUMAN_XARM7, human_hand_tokenizer="g1", embodiments=["g1"])
