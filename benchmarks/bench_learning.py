@@ -11,7 +11,16 @@ policy and checkpoint: steps, samples seen, success rate with its 95% Wilson int
 writes ``results.json`` under ``--out``. Policies train one after the other, never side by side, so each gets the
 machine alike. Stages already done under ``--out`` are skipped.
 
+With ``--pretrain`` each policy is first pretrained on a mixture of other (embodiment, task) pairs
+(``--pretrain-demos`` each, merged with ``egox-merge``, ``--pretrain-steps`` steps), then finetuned on the target's
+demos from that checkpoint (``--policy.path``), as ``egox-experiment`` does; ``--retarget-hand`` collects the
+mixture's human demos with their fingertips retargeted to that robot hand's joints, for
+``--policy.human_hand_tokenizer``.
+
     .venv/bin/python benchmarks/bench_learning.py --targets xarm7:sort,z1:scoop --demos 50 --minutes 60
+    .venv/bin/python benchmarks/bench_learning.py --targets xarm7:sort --policies mxt_plus --demos 25 --steps 3000 \
+        --pretrain human:sort,human:scoop,xarm7:scoop --retarget-hand xarm7 \
+        --extra-args="--policy.human_hand_tokenizer=xarm7" --label human_hand
 """
 
 from __future__ import annotations
@@ -34,7 +43,7 @@ BATCH_SIZE = 32
 UNBOUNDED_STEPS = 10_000_000  # lerobot-train's --steps; the wall-clock budget stops the run first
 
 
-def _collect(embodiment: str, task: str, demos: int, root: Path, log: Path) -> None:
+def _collect(embodiment: str, task: str, demos: int, root: Path, log: Path, retarget_hand: str | None = None) -> None:
     from lerobot_egox.commands import console_script, run_command
     from lerobot_egox.experiment.plans import COLLECT_SEED
 
@@ -42,12 +51,36 @@ def _collect(embodiment: str, task: str, demos: int, root: Path, log: Path) -> N
         return
     command = [console_script("egox-collect"), f"--embodiment={embodiment}", f"--task={task}", "--variant=id"]
     command += [f"--episodes={demos}", f"--seed={COLLECT_SEED}", f"--root={root}"]
+    if retarget_hand is not None and embodiment == "human":
+        command.append(f"--retarget_hand={retarget_hand}")
     run_command(command, log=log)
+
+
+def _pretrain_mixture(pairs: list[str], demos: int, retarget_hand: str | None, out: Path) -> Path:
+    """The merged dataset of ``demos`` demos of each EMBODIMENT:TASK pair (collected first where missing)."""
+    from lerobot_egox.commands import console_script, run_command
+
+    hand = f"_hand_{retarget_hand}" if retarget_hand else ""
+    mixture = out / "data" / f"mix_{'_'.join(p.replace(':', '-') for p in pairs)}_{demos}{hand}"
+    if mixture.exists():
+        return mixture
+    parts = []
+    for pair in pairs:
+        embodiment, task = pair.split(":")
+        part_hand = hand if embodiment == "human" else ""
+        part = out / "data" / f"{embodiment}_{task}_{demos}{part_hand}"
+        _collect(embodiment, task, demos, part, out / "logs" / f"collect_{part.name}.log", retarget_hand)
+        parts.append(part)
+    run_command(
+        [console_script("egox-merge"), "--roots", *map(str, parts), f"--out={mixture}"],
+        log=out / "logs" / f"merge_{mixture.name}.log",
+    )
+    return mixture
 
 
 def _train(
     policy: str,
-    extra_args: list[str],
+    policy_args: list[str],
     data: Path,
     out: Path,
     minutes: float,
@@ -55,7 +88,8 @@ def _train(
     checkpoint_every: int,
     log: Path,
 ) -> dict:
-    """``lerobot-train`` until the wall-clock budget is spent or ``steps`` are done; returns the run's record."""
+    """``lerobot-train`` of ``policy`` (its flags: ``policy_args``) until the wall-clock budget is spent or ``steps``
+    are done; returns the run's record."""
     from lerobot_egox.commands import CPU_NUM_WORKERS, cpu_train_env, lerobot_train_command
     from lerobot_egox.experiment.plans import TRAIN_SEED
 
@@ -66,7 +100,7 @@ def _train(
     command = lerobot_train_command(
         data,
         out,
-        [*CPU_POLICY_ARGS[policy], *extra_args],
+        policy_args,
         steps or UNBOUNDED_STEPS,
         BATCH_SIZE,
         num_workers=CPU_NUM_WORKERS,
@@ -96,7 +130,7 @@ def _train(
     checkpoints = sorted((p.name for p in (out / "checkpoints").iterdir() if p.name.isdigit()), key=int)
     if not checkpoints:
         raise RuntimeError(f"no checkpoint within {minutes} minutes; lower --checkpoint-every (see {log})")
-    record = {"policy": policy, "extra_args": extra_args, "wall_s": time.monotonic() - start}
+    record = {"policy": policy, "policy_args": policy_args, "wall_s": time.monotonic() - start}
     record |= {"checkpoints": checkpoints, "batch_size": BATCH_SIZE}
     record_path.write_text(json.dumps(record, indent=2))
     return record
@@ -148,8 +182,16 @@ def main() -> None:
     parser.add_argument(
         "--fit-check", action="store_true", help="also evaluate the last checkpoint on the collection seeds"
     )
+    parser.add_argument("--pretrain", default="", help="comma-separated EMBODIMENT:TASK of a pretraining mixture")
+    parser.add_argument("--pretrain-demos", type=int, default=16, help="demos of each pretraining pair")
+    parser.add_argument("--pretrain-steps", type=int, default=3000)
+    parser.add_argument(
+        "--retarget-hand", choices=("g1", "xarm7"), help="collect the mixture's human demos retargeted to this hand"
+    )
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_learning"))
     args = parser.parse_args()
+    extra_args = args.extra_args.split()
+    pretrain = [pair for pair in args.pretrain.split(",") if pair]
 
     out = args.out.absolute()
     rows = []
@@ -159,12 +201,30 @@ def main() -> None:
         data = out / "data" / f"{embodiment}_{task}_{args.demos}"
         _collect(embodiment, task, args.demos, data, out / "logs" / f"collect_{data.name}.log")
         for policy in args.policies.split(","):
+            label = f"_{args.label}" if args.label else ""
+            policy_args = [*CPU_POLICY_ARGS[policy], *extra_args]
+            if pretrain:
+                mixture = _pretrain_mixture(pretrain, args.pretrain_demos, args.retarget_hand, out)
+                pretrained = f"pretrain_{policy}_{mixture.name}_{args.pretrain_steps}steps{label}"
+                _train(
+                    policy,
+                    policy_args,
+                    mixture,
+                    out / "train" / pretrained,
+                    args.minutes,
+                    args.pretrain_steps,
+                    args.pretrain_steps,
+                    out / "logs" / f"train_{pretrained}.log",
+                )
+                checkpoint = out / "train" / pretrained / "checkpoints" / "last" / "pretrained_model"
+                policy_args = [f"--policy.path={checkpoint}", *extra_args]
+                label = f"_from_{pretrained}"
             name = f"{policy}_{data.name}_{args.minutes:g}min"
-            name += (f"_{args.steps}steps" if args.steps else "") + (f"_{args.label}" if args.label else "")
+            name += (f"_{args.steps}steps" if args.steps else "") + label
             train_dir = out / "train" / name
             record = _train(
                 policy,
-                args.extra_args.split(),
+                policy_args,
                 data,
                 train_dir,
                 args.minutes,
@@ -190,6 +250,9 @@ def main() -> None:
                     out / "logs" / f"eval_{eval_dir.name}.log",
                 )
                 row = {"target": target, "policy": policy, "extra_args": args.extra_args, "demos": args.demos}
+                if pretrain:
+                    row |= {"pretrain": args.pretrain, "pretrain_demos": args.pretrain_demos}
+                    row |= {"pretrain_steps": args.pretrain_steps, "retarget_hand": args.retarget_hand}
                 row |= {"minutes": args.minutes, "steps_limit": args.steps}
                 row |= {"step": step, "samples": step * BATCH_SIZE, "train_wall_s": record["wall_s"], **result}
                 row["eval_seeds"] = "collection" if seen else "held_out"
