@@ -37,6 +37,7 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from lerobot_egox.embodiments import RETARGET_HANDS
 from lerobot_egox.experiment.plans import CPU_POLICY_ARGS
 
 BATCH_SIZE = 32
@@ -83,13 +84,13 @@ def _train(
     policy_args: list[str],
     data: Path,
     out: Path,
-    minutes: float,
+    minutes: float | None,
     steps: int | None,
     checkpoint_every: int,
     log: Path,
 ) -> dict:
-    """``lerobot-train`` of ``policy`` (its flags: ``policy_args``) until the wall-clock budget is spent or ``steps``
-    are done; returns the run's record."""
+    """``lerobot-train`` of ``policy`` (its flags: ``policy_args``) until the wall-clock budget of ``minutes`` is
+    spent (``None``: until its ``steps`` are done) or ``steps`` are done; returns the run's record."""
     from lerobot_egox.commands import CPU_NUM_WORKERS, cpu_train_env, lerobot_train_command
     from lerobot_egox.experiment.plans import TRAIN_SEED
 
@@ -120,7 +121,7 @@ def _train(
             env=os.environ | cpu_train_env(policy),
         )
         try:
-            process.wait(timeout=minutes * 60)
+            process.wait(timeout=None if minutes is None else minutes * 60)
             if process.returncode != 0 or steps is None:
                 raise RuntimeError(f"lerobot-train ended before its budget (status {process.returncode}); see {log}")
         except subprocess.TimeoutExpired:
@@ -164,7 +165,9 @@ def main() -> None:
     parser.add_argument("--targets", default="xarm7:sort,z1:scoop", help="comma-separated EMBODIMENT:TASK")
     parser.add_argument("--policies", default="mxt_plus,act", help=f"comma-separated, of {sorted(CPU_POLICY_ARGS)}")
     parser.add_argument("--demos", type=int, default=50)
-    parser.add_argument("--minutes", type=float, default=60.0, help="lerobot-train wall-clock budget per policy")
+    parser.add_argument(
+        "--minutes", type=float, default=60.0, help="wall-clock budget of each target training (a pretraining has none)"
+    )
     parser.add_argument(
         "--steps",
         type=int,
@@ -186,18 +189,24 @@ def main() -> None:
     parser.add_argument("--pretrain-demos", type=int, default=16, help="demos of each pretraining pair")
     parser.add_argument("--pretrain-steps", type=int, default=3000)
     parser.add_argument(
-        "--retarget-hand", choices=("g1", "xarm7"), help="collect the mixture's human demos retargeted to this hand"
+        "--retarget-hand",
+        choices=RETARGET_HANDS,
+        help="collect the mixture's human demos retargeted to this hand (read with --policy.human_hand_tokenizer)",
     )
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_learning"))
     args = parser.parse_args()
     extra_args = args.extra_args.split()
     pretrain = [pair for pair in args.pretrain.split(",") if pair]
+    if args.retarget_hand and not any(pair.startswith("human:") for pair in pretrain):
+        parser.error("--retarget-hand retargets the human demos of a --pretrain mixture, which has none")
 
     out = args.out.absolute()
     rows = []
     print(f"{'target':<12} {'policy':<9} {'step':>6} {'samples':>8} {'success % (95% CI)':>20} {'score':>6} eval seeds")
     for target in args.targets.split(","):
         embodiment, task = target.split(":")
+        if target in pretrain:
+            parser.error(f"the pretraining mixture holds the target {target} (its demos would be the target's own)")
         data = out / "data" / f"{embodiment}_{task}_{args.demos}"
         _collect(embodiment, task, args.demos, data, out / "logs" / f"collect_{data.name}.log")
         for policy in args.policies.split(","):
@@ -211,7 +220,7 @@ def main() -> None:
                     policy_args,
                     mixture,
                     out / "train" / pretrained,
-                    args.minutes,
+                    None,
                     args.pretrain_steps,
                     args.pretrain_steps,
                     out / "logs" / f"train_{pretrained}.log",

@@ -16,6 +16,8 @@ import numpy as np
 from lerobot_egox import layout
 
 HUMAN = "human"  # the embodiment of human demonstrations
+# The robot hands a human's fingertips can be retargeted to (lerobot_egox.hand_retargeting).
+RETARGET_HANDS = ("g1", "xarm7")
 BIMANUAL = "bimanual"
 RIGHT = "right"
 LEFT = "left"

@@ -38,9 +38,8 @@ from scipy.optimize import least_squares
 from scipy.signal import butter, filtfilt
 
 from lerobot_egox import layout
-from lerobot_egox.embodiments import EMBODIMENTS, HUMAN, get_embodiment
+from lerobot_egox.embodiments import EMBODIMENTS, HUMAN, RETARGET_HANDS, get_embodiment
 
-RETARGET_HANDS = ("g1", "xarm7")
 RESIDUAL_UNIT = 1e-3  # metres: the solver's residuals are in millimetres, so its tolerances suit hand sizes
 TEMPORAL_WEIGHT = 1.0  # millimetres of fingertip error that one radian of joint motion between frames costs
 SMOOTHING_CUTOFF = 4.0  # Hz at the EgoX frame rate: finger motions of a quarter second pass, tracking jitter not

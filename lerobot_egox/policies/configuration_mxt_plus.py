@@ -16,7 +16,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_egox import layout
-from lerobot_egox.embodiments import EMBODIMENTS, HUMAN
+from lerobot_egox.embodiments import EMBODIMENTS, RETARGET_HANDS
 
 PRESETS: dict[str, dict[str, int | str]] = {
     "small": {
@@ -171,7 +171,8 @@ class MXTPlusConfig(PreTrainedConfig):
     embodiment_loss_weights: dict[str, float] = field(default_factory=dict)
     # The robot (g1, xarm7) whose ee_joints tokenizer also reads the human's ee_joints: its fingertips retargeted to
     # that robot's hand (egox-convert / egox-collect --retarget_hand), normalised with the robot's statistics, so that
-    # one joint angle is one input whoever made it; null: the human's ee_joints are not read.
+    # one joint angle is one input whoever made it; the training data must hold that robot's episodes too. null: the
+    # human's ee_joints are not read.
     human_hand_tokenizer: str | None = None
 
     # Embodiment dreaming: predict future embodiment latents from the trunk output.
@@ -257,12 +258,10 @@ class MXTPlusConfig(PreTrainedConfig):
             raise ValueError(f"n_action_steps {self.n_action_steps} exceeds chunk_size {self.chunk_size}")
         if self.temporal_ensemble_coeff is not None and self.n_action_steps > 1:
             raise ValueError("temporal ensembling queries the policy every step: set --policy.n_action_steps=1")
-        hand = EMBODIMENTS.get(self.human_hand_tokenizer) if self.human_hand_tokenizer is not None else None
-        if self.human_hand_tokenizer is not None and (hand is None or hand.name == HUMAN or not hand.ee_joint_names):
-            hands = sorted(name for name, spec in EMBODIMENTS.items() if spec.ee_joint_names and name != HUMAN)
+        if self.human_hand_tokenizer is not None and self.human_hand_tokenizer not in RETARGET_HANDS:
             raise ValueError(
-                f"human_hand_tokenizer must be a robot with hand joints, one of {hands}; "
-                f"got {self.human_hand_tokenizer!r}"
+                f"human_hand_tokenizer must be a robot hand that human data is retargeted to, one of "
+                f"{list(RETARGET_HANDS)}; got {self.human_hand_tokenizer!r}"
             )
         unknown = set(self.embodiments) - set(EMBODIMENTS)
         if unknown:

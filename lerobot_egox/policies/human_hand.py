@@ -3,18 +3,22 @@
 
 ``egox-convert`` and ``egox-collect`` with ``--retarget_hand`` write a human episode's fingertips retargeted to a
 robot hand's joints into its ``ee_joints`` and record the robot in the source's settings in ``meta/egox.json``
-(``retarget_hand``), which ``egox-merge`` keeps. MXT+ reads those joints with that robot's ``ee_joints`` tokenizer
-when ``human_hand_tokenizer`` names it; this module makes sure the option and the data agree.
+(``retarget_hand``), which ``egox-merge`` keeps. MXT+ reads those joints with that robot's ``ee_joints`` tokenizer,
+normalised with that robot's statistics, when ``human_hand_tokenizer`` names it; this module makes sure the option
+and the data agree.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from pathlib import Path
 
-from lerobot_egox.egox_meta import recorded_sources
+from lerobot_egox import layout
+from lerobot_egox.egox_meta import UNRECORDED_SOURCE, recorded_sources
 
 logger = logging.getLogger(__name__)
+OPTION = "--policy.human_hand_tokenizer"
 
 
 def retargeted_hands(root: str | Path) -> set[str]:
@@ -28,31 +32,40 @@ def retargeted_hands(root: str | Path) -> set[str]:
     return hands
 
 
-def check_human_hand(root: str | Path, human_hand_tokenizer: str | None) -> None:
-    """Raise where ``human_hand_tokenizer`` cannot read the dataset's human hand joints as asked: the data has none,
-    or they were retargeted to another hand (or to several). Without the option, warn that retargeted joints go
-    unread."""
+def check_human_hand(root: str | Path, human_hand_tokenizer: str | None, data_embodiments: Iterable[str]) -> None:
+    """Raise where ``human_hand_tokenizer`` cannot read the human hand joints of the dataset at ``root`` (whose
+    episodes are of ``data_embodiments``) as asked: no source retargeted any, they were retargeted to another hand
+    (or to several), or the data has no episodes of that robot to normalise them with. Without the option, warn
+    that retargeted joints go unread."""
     hands = retargeted_hands(root)
-    option = "--policy.human_hand_tokenizer"
-    where = f"{Path(root) / 'meta/egox.json'} (its sources' retarget_hand)"
+    meta = Path(root) / layout.EGOX_META_FILE
     if human_hand_tokenizer is None:
         if hands:
             logger.warning(
-                "the human ee_joints of %s are retargeted to %s, which the policy does not read; pass %s=%s to read "
-                "them with that robot's ee_joints tokenizer",
-                where,
+                "the human episodes of %s carry hand joints retargeted to %s (%s), which the policy does not read; "
+                "pass %s=%s to read them with that robot's ee_joints tokenizer",
+                root,
                 sorted(hands),
-                option,
+                meta,
+                OPTION,
                 sorted(hands)[0],
             )
         return
+    asked = f"{OPTION}={human_hand_tokenizer}"
     if not hands:
+        unrecorded = recorded_sources(root) == [UNRECORDED_SOURCE]
+        why = f"{meta} is missing or lists no source" if unrecorded else f"no source in {meta} records retarget_hand"
         raise ValueError(
-            f"{option}={human_hand_tokenizer} reads the human's retargeted hand joints, but no source of {where} "
-            "retargeted any: convert or collect the human data with --retarget_hand, or drop the option"
+            f"{asked} reads the human's retargeted hand joints, but {why}: convert or collect the human data with "
+            "--retarget_hand (egox-merge keeps the record), or drop the option"
         )
     if hands != {human_hand_tokenizer}:
         raise ValueError(
-            f"{option}={human_hand_tokenizer}, but the human ee_joints of {where} are retargeted to {sorted(hands)}: "
-            "one policy reads one robot hand's joints; retarget every human source to that hand"
+            f"{asked}, but the human hand joints of {root} are retargeted to {sorted(hands)} (the retarget_hand of "
+            f"the sources in {meta}): one policy reads one robot hand's joints; retarget every human source to it"
+        )
+    if human_hand_tokenizer not in set(data_embodiments):
+        raise ValueError(
+            f"{asked} normalises the human's hand joints with {human_hand_tokenizer}'s statistics, but {root} has no "
+            f"{human_hand_tokenizer} episodes: add some to the training mixture (egox-merge)"
         )

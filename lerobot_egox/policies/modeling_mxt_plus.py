@@ -28,6 +28,7 @@ statistics, and made absolute again at inference (``lerobot_egox.policies.action
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import types
 from collections import deque
@@ -57,6 +58,8 @@ from lerobot_egox.policies.human_hand import check_human_hand
 from lerobot_egox.policies.model_card import policy_model_card
 from lerobot_egox.policies.token_group import TokenGroup
 from lerobot_egox.statistics import embodiment_stats, embodiments_in_stats, frame_count, valid_stats
+
+logger = logging.getLogger(__name__)
 
 IMAGE_PAD_KEY = f"{layout.IMAGE_KEY}_is_pad"
 STATE_PAD_KEY = f"{layout.STATE_KEY}_is_pad"
@@ -443,8 +446,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 self.chunk_relative_stats = chunk_relative_stats(dataset_meta.root, config.chunk_size)
         self.embodiment_modules = nn.ModuleDict({name: EmbodimentModules(self.specs[name], config) for name in names})
         self.state_tokenizer_owners = self._state_tokenizer_owners()
-        if dataset_meta is not None and HUMAN in embodiments_in_stats(dataset_stats or {}):
-            check_human_hand(dataset_meta.root, config.human_hand_tokenizer)
+        data_embodiments = embodiments_in_stats(dataset_stats or {})
+        if dataset_meta is not None and HUMAN in data_embodiments:
+            check_human_hand(dataset_meta.root, config.human_hand_tokenizer, data_embodiments)
         self.n_tokens_per_slot = config.n_state_tokens
         self.n_tokens = config.n_image_tokens + len(layout.STATE.slots) * config.n_state_tokens
         self.n_tokens += 1 if config.embodiment_token else 0
@@ -491,13 +495,17 @@ class MXTPlusPolicy(PreTrainedPolicy):
         the ``human_hand_tokenizer`` robot's for the human's retargeted ``ee_joints``."""
         owners = {name: dict.fromkeys(mods.state_slots, name) for name, mods in self.embodiment_modules.items()}
         hand = self.config.human_hand_tokenizer
-        if hand is not None and HUMAN in owners:
-            if hand not in owners:
-                raise ValueError(
-                    f"--policy.human_hand_tokenizer={hand} reads the human's hand joints with {hand}'s ee_joints "
-                    f"tokenizer, but the policy's embodiments {list(owners)} lack {hand}: add it to the training "
-                    f"data or to --policy.embodiments"
-                )
+        if hand is None:
+            return owners
+        if HUMAN not in owners:
+            logger.warning("--policy.human_hand_tokenizer=%s has no effect: the policy has no human embodiment", hand)
+        elif hand not in owners:
+            raise ValueError(
+                f"--policy.human_hand_tokenizer={hand} reads the human's hand joints with {hand}'s ee_joints "
+                f"tokenizer, but the policy's embodiments {list(owners)} lack {hand}: add {hand} episodes to the "
+                "training data"
+            )
+        else:
             owners[HUMAN][HAND_JOINTS_SLOT] = hand
         return owners
 
@@ -531,7 +539,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
 
     def _share_hand_stats(self) -> None:
         """Normalise the human's retargeted ``ee_joints`` with the statistics of the robot whose tokenizer reads them
-        (where that robot has statistics; else the human's own stay)."""
+        (the training data holds that robot, :func:`check_human_hand`)."""
         owner = self.state_tokenizer_owners.get(HUMAN, {}).get(HAND_JOINTS_SLOT, HUMAN)
         if owner == HUMAN or not bool(self.embodiment_modules[owner].normalizer.has_stats):
             return

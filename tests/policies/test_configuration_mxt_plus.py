@@ -68,8 +68,8 @@ def test_dreaming_loads_future_observations_and_mxt_does_not():
         ("mxt_plus", {"action_head": "flow", "flow_steps": 0}, "flow_steps must be >= 1"),
         ("mxt_plus", {"dream_offset_sampling": "last"}, "dream_offset_sampling must be one of"),
         ("mxt", {"compile_model": True, "compile_mode": "fast"}, "compile_mode must be one of"),
-        ("mxt_plus", {"human_hand_tokenizer": "human"}, "human_hand_tokenizer must be a robot with hand joints"),
-        ("mxt_plus", {"human_hand_tokenizer": "z1"}, r"one of \['g1', 'locoman', 'r1lite', 'xarm7'\]"),
+        ("mxt_plus", {"human_hand_tokenizer": "human"}, "human_hand_tokenizer must be a robot hand"),
+        ("mxt_plus", {"human_hand_tokenizer": "r1lite"}, r"one of \['g1', 'xarm7'\]"),
     ],
 )
 def test_bad_settings_fail_with_a_message(policy_type, overrides, message):

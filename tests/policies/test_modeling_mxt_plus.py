@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import logging
 import shutil
 
 import numpy as np
@@ -882,7 +883,14 @@ def test_a_policy_reading_human_hands_finetunes_on_robot_data(
 def test_human_hand_tokenizer_must_name_the_datas_retargeted_hand(retargeted_human_xarm7_dataset, human_z1_dataset):
     with pytest.raises(ValueError, match=r"retargeted to \['xarm7'\]"):
         build_policy(retargeted_human_xarm7_dataset, repo_id=HUMAN_XARM7, human_hand_tokenizer="g1", embodiments=["g1"])
-    with pytest.raises(ValueError, match=r"no source .* retargeted any"):
+    with pytest.raises(ValueError, match=r"no source in .* records retarget_hand"):
         build_policy(human_z1_dataset, repo_id="local/human_z1", human_hand_tokenizer="xarm7", embodiments=["xarm7"])
     with pytest.raises(ValueError, match="lack g1"):
         build_policy(retargeted_human_xarm7_dataset, repo_id=HUMAN_XARM7, human_hand_tokenizer="g1")
+
+
+def test_human_hand_tokenizer_without_a_human_says_it_does_nothing(two_embodiment_dataset, caplog):
+    with caplog.at_level(logging.WARNING):
+        policy = build_policy(two_embodiment_dataset, human_hand_tokenizer="xarm7")
+    assert "has no effect: the policy has no human embodiment" in caplog.text
+    assert all(owner == name for name, slots in policy.state_tokenizer_owners.items() for owner in slots.values())
