@@ -6,8 +6,9 @@ Per embodiment ``e`` the policy owns (in ``self.embodiment_modules[e]``):
   aggregation to ``n_image_tokens`` tokens;
 - one tokenizer per state slot the embodiment has: a per-dimension MLP (each dimension's value becomes a feature
   vector, plus a learned dimension embedding) -> cross-attention aggregation to ``n_state_tokens`` tokens, with
-  masked dimensions excluded by a boolean key-padding mask (the human's ``ee_joints``, retargeted to a robot hand,
-  are read by that robot's tokenizer with ``human_hand_tokenizer``, ``lerobot_egox.policies.human_hand``);
+  masked dimensions excluded by a boolean key-padding mask, all slots in one batched call
+  (``lerobot_egox.policies.slot_tokenizers``; the human's ``ee_joints``, retargeted to a robot hand, are read by
+  that robot's tokenizer with ``human_hand_tokenizer``, ``lerobot_egox.policies.human_hand``);
 - the embodiment tokenizer ``A_e``: one-query cross-attention over the dreaming sources' features (image features,
   ``robot_joints``, ``ee_joints``, each plus a learned source embedding) giving one embodiment latent, which also
   enters the trunk as a token;
@@ -56,6 +57,7 @@ from lerobot_egox.policies.configuration_mxt_plus import (
 from lerobot_egox.policies.flow_head import FlowMatchingExpert
 from lerobot_egox.policies.human_hand import check_human_hand
 from lerobot_egox.policies.model_card import policy_model_card
+from lerobot_egox.policies.slot_tokenizers import SlotTokenizers
 from lerobot_egox.policies.token_group import TokenGroup
 from lerobot_egox.statistics import embodiment_stats, embodiments_in_stats, frame_count, valid_stats
 
@@ -163,22 +165,6 @@ class ImageEncoder(nn.Module):
             pos = sinusoidal_2d(height, width, self.dim).to(feature_map.device)
             self._pos[(height, width)] = pos
         return feature_map.flatten(2).transpose(1, 2) + pos.to(feature_map.dtype)
-
-
-class StateEncoder(nn.Module):
-    """A per-dimension MLP for one state slot: each dimension's value -> a feature vector plus a learned dimension
-    embedding, (B, size) -> (B, size, dim). The first layer is per dimension with unit-scale random weights and
-    biases, so the features keep the value's magnitude (a LayerNorm here would keep only its sign)."""
-
-    def __init__(self, size: int, dim: int) -> None:
-        super().__init__()
-        self.scale = nn.Parameter(torch.randn(size, dim))
-        self.bias = nn.Parameter(torch.randn(size, dim))
-        self.out = nn.Linear(dim, dim)
-        self.dim_embedding = nn.Parameter(torch.randn(size, dim) * 0.02)
-
-    def forward(self, values: Tensor) -> Tensor:
-        return self.out(F.silu(values.unsqueeze(-1) * self.scale + self.bias)) + self.dim_embedding
 
 
 class TokenAggregator(nn.Module):
@@ -294,10 +280,7 @@ class EmbodimentModules(nn.Module):
         self.normalizer = EmbodimentNormalizer()
         self.image_encoder = ImageEncoder(config.image_backbone, d)
         self.image_aggregator = TokenAggregator(d, config.n_image_tokens, heads, drop)
-        self.state_encoders = nn.ModuleDict({slot: StateEncoder(size, d) for slot, size in self.state_slots.items()})
-        self.state_aggregators = nn.ModuleDict(
-            {slot: TokenAggregator(d, config.n_state_tokens, heads, drop) for slot in self.state_slots}
-        )
+        self.slot_tokenizers = SlotTokenizers(self.state_slots, d, config.n_state_tokens, heads, drop)
         # Latent dreaming requires the token (the config checks it): A_e is trained through it.
         use_latent = config.embodiment_token
         source_sizes = {
@@ -330,8 +313,8 @@ class EmbodimentModules(nn.Module):
         modules: dict[str, nn.Module] = {"embodiment_tokenizer": self.embodiment_tokenizer}
         if DREAM_IMAGE_SOURCE in self.dream_sources:
             modules["image_encoder"] = self.image_encoder
-        for slot in self.dream_state_slots():
-            modules[slot] = self.state_encoders[slot]
+        if self.dream_state_slots():
+            modules["slot_encoders"] = self.slot_tokenizers.encoders
         return nn.ModuleDict(modules)
 
 
@@ -344,23 +327,17 @@ def _action_expert(config: MXTPlusConfig, slot_size: int) -> nn.Module:
     return _mlp(trunk_out, config.expert_hidden_dim, out)
 
 
-def _encode_dream_sources(
-    encoders: nn.ModuleDict,
-    sources: list[str],
-    image_map: Tensor | None,
-    state: Tensor,
-    mask: Tensor,
-    state_slots: dict[str, int],
-) -> dict[str, tuple[Tensor, Tensor | None]]:
-    """Features of the dreaming sources for the teacher: the image feature map (given) and the joint slots'
-    per-dimension features from ``encoders`` (slot -> encoder) with their validity."""
-    out: dict[str, tuple[Tensor, Tensor | None]] = {}
-    for source in sources:
-        if source == DREAM_IMAGE_SOURCE:
-            out[source] = (image_map, None)
-            continue
-        values, valid = _slot(state, mask, source, state_slots[source])
-        out[source] = (encoders[source](values), valid)
+def _slot_sources(
+    tokenizers: SlotTokenizers, slots: list[str], features: Tensor, valid: Tensor, index: list[int] | None = None
+) -> dict[str, tuple[Tensor, Tensor]]:
+    """The per-dimension features (n, size, dim) and validity (n, size) of ``slots`` from the stacked features of
+    the slots at ``index`` of ``tokenizers`` (None: all of them), as ``A_e`` reads its joint sources."""
+    out = {}
+    for slot in slots:
+        position = tokenizers.slots.index(slot)
+        stacked = position if index is None else index.index(position)
+        size = tokenizers.sizes[position]
+        out[slot] = (features[:, stacked, :size], valid[:, stacked, :size])
     return out
 
 
@@ -446,6 +423,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 self.chunk_relative_stats = chunk_relative_stats(dataset_meta.root, config.chunk_size)
         self.embodiment_modules = nn.ModuleDict({name: EmbodimentModules(self.specs[name], config) for name in names})
         self.state_tokenizer_owners = self._state_tokenizer_owners()
+        self.state_tokenizer_calls = self._state_tokenizer_calls()
         data_embodiments = embodiments_in_stats(dataset_stats or {})
         if dataset_meta is not None and HUMAN in data_embodiments:
             check_human_hand(dataset_meta.root, config.human_hand_tokenizer, data_embodiments)
@@ -508,6 +486,17 @@ class MXTPlusPolicy(PreTrainedPolicy):
         else:
             owners[HUMAN][HAND_JOINTS_SLOT] = hand
         return owners
+
+    def _state_tokenizer_calls(self) -> dict[str, list[tuple[str, list[int] | None]]]:
+        """Embodiment -> the tokenizer calls that tokenize its state: (owner, the owner's slot positions, None for
+        all of them), its own first."""
+        calls = {}
+        for name, owners in self.state_tokenizer_owners.items():
+            calls[name] = [(name, None)]
+            for owner in dict.fromkeys(o for o in owners.values() if o != name):
+                borrowed = [slot for slot, o in owners.items() if o == owner]
+                calls[name].append((owner, self.embodiment_modules[owner].slot_tokenizers.index_of(borrowed)))
+        return calls
 
     def _check_offsets(self, dataset_meta: Any) -> None:
         lengths = dataset_meta.episodes["length"] if dataset_meta.episodes is not None else []
@@ -636,19 +625,19 @@ class MXTPlusPolicy(PreTrainedPolicy):
         image_map = mods.image_encoder(images)
         groups = [TokenGroup.of(mods.image_aggregator(mods.image_encoder.tokens(image_map)))]
         sources: dict[str, tuple[Tensor, Tensor | None]] = {DREAM_IMAGE_SOURCE: (image_map, None)}
-        owners = self.state_tokenizer_owners[name]
-        for slot in layout.STATE.slots:
-            if slot.name not in owners:
-                groups.append(TokenGroup.absent(n, k, d, like=images))
-                continue
-            tokenizer = self.embodiment_modules[owners[slot.name]]
-            values, valid = _slot(state, mask, slot.name, tokenizer.state_slots[slot.name])
-            any_valid = valid.any(-1)
-            # A row with no valid dimension attends to its zeros (finite); its tokens are then dropped.
-            padding = ~valid & any_valid.unsqueeze(-1)
-            feats = tokenizer.state_encoders[slot.name](values)
-            sources[slot.name] = (feats, valid)
-            groups.append(TokenGroup.of(tokenizer.state_aggregators[slot.name](feats, padding), any_valid))
+        # Every state slot's tokens at its place in the layout; slots nobody tokenizes stay absent.
+        n_slots = len(layout.STATE.slots)
+        state_tokens = images.new_zeros(n, n_slots, k, d)
+        state_present = torch.zeros(n, n_slots, dtype=torch.bool, device=images.device)
+        for owner, index in self.state_tokenizer_calls[name]:
+            tokenizers = self.embodiment_modules[owner].slot_tokenizers
+            features, valid, tokens, any_valid = tokenizers(state, mask, index)
+            if owner == name:
+                sources |= _slot_sources(tokenizers, mods.dream_state_slots(), features, valid, index)
+            positions = tokenizers.positions(index)
+            state_tokens = state_tokens.index_copy(1, positions, tokens)
+            state_present = state_present.index_copy(1, positions, any_valid)
+        groups.append(TokenGroup(state_tokens.flatten(1, 2), state_present.repeat_interleave(k, 1)))
         if self.config.embodiment_token:
             if mods.embodiment_tokenizer is None:
                 groups.append(TokenGroup.absent(n, 1, d, like=images))
@@ -833,10 +822,13 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 images = self._future(batch[layout.IMAGE_KEY], rows, chosen).flatten(0, 1)
                 images = images.float() / 255.0 if images.dtype == torch.uint8 else images
                 image_map = teacher["image_encoder"](images)
-            flat_state, flat_mask = state.flatten(0, 1), mask.flatten(0, 1)
-            sources = _encode_dream_sources(
-                teacher, mods.dream_sources, image_map, flat_state, flat_mask, mods.state_slots
-            )
+            sources: dict[str, tuple[Tensor, Tensor | None]] = {DREAM_IMAGE_SOURCE: (image_map, None)}
+            slots = mods.dream_state_slots()
+            if slots:
+                index = mods.slot_tokenizers.index_of(slots)
+                values, present = mods.slot_tokenizers.gather(state.flatten(0, 1), mask.flatten(0, 1), index)
+                features = teacher["slot_encoders"](values, index)
+                sources |= _slot_sources(mods.slot_tokenizers, slots, features, present, index)
             latents = teacher["embodiment_tokenizer"](sources).view(n, k, -1)
             center = self.dream_centers[name]
             targets = latents - center.mean

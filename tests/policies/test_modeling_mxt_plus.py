@@ -667,6 +667,14 @@ def _masked_xarm_inputs(policy, batch):
     return policy._normalised_inputs("xarm7", masked, rows), keep
 
 
+def _slot_features(mods, slot: str, state: torch.Tensor) -> torch.Tensor:
+    """The per-dimension features (n, size, d) of one state slot's values in ``state``, all taken as valid."""
+    tokenizers = mods.slot_tokenizers
+    values, _ = tokenizers.gather(state, torch.ones_like(state))
+    position = tokenizers.slots.index(slot)
+    return tokenizers.encoders(values)[:, position, : tokenizers.sizes[position]]
+
+
 def test_masked_state_dimensions_act_as_if_physically_removed(policy, batch):
     """The state tokenizer's attention over a slot's dimensions equals the attention over only the valid ones: it
     goes red if the boolean key-padding mask is dropped or passed as a 0/1 float (which attention adds to the
@@ -678,9 +686,10 @@ def test_masked_state_dimensions_act_as_if_physically_removed(policy, batch):
     slot_index = [s.name for s in layout.STATE.slots].index("right_ee_pose")
     start = policy.config.n_image_tokens + slot_index * policy.n_tokens_per_slot
     got = tokens[:, start : start + policy.n_tokens_per_slot]
-    values = state[:, _slot_dims("right_ee_pose", "xarm7")]
-    encoder, aggregator = mods.state_encoders["right_ee_pose"], mods.state_aggregators["right_ee_pose"]
-    removed = aggregator(encoder(values)[:, keep])
+    tokenizers = mods.slot_tokenizers
+    slot = tokenizers.index_of(["right_ee_pose"])
+    features = _slot_features(mods, "right_ee_pose", state)[:, keep]
+    removed = tokenizers.aggregators(features.unsqueeze(1), None, slot)[:, 0]
     torch.testing.assert_close(got, removed, atol=ATOL, rtol=0)
     assert present[:, start : start + policy.n_tokens_per_slot].all()
 
@@ -711,10 +720,10 @@ def test_embodiment_latent_ignores_masked_joint_dimensions(policy, batch):
     values = state[:, joints]
     valid = torch.ones_like(values, dtype=torch.bool)
     valid[:, 2] = False
-    feats = mods.state_encoders["robot_joints"](values)
+    feats = _slot_features(mods, "robot_joints", state)
     sources = {"image": (image_map, None), "robot_joints": (feats, valid)}
     sources["ee_joints"] = (
-        mods.state_encoders["ee_joints"](state[:, _slot_dims("ee_joints", "xarm7")]),
+        _slot_features(mods, "ee_joints", state),
         torch.zeros_like(state[:, _slot_dims("ee_joints", "xarm7")], dtype=torch.bool),
     )
     reference = mods.embodiment_tokenizer(sources)
@@ -842,7 +851,9 @@ def test_the_humans_retargeted_hand_joints_are_read_by_the_robots_tokenizer(reta
     human_only = _rows(batch, human.nonzero().squeeze(1))
     policy.forward(human_only)[0].backward()
     xarm7 = policy.embodiment_modules["xarm7"]
-    assert xarm7.state_encoders["ee_joints"].scale.grad.abs().sum() > 0
+    scale_grad = xarm7.slot_tokenizers.encoders.scale.grad.abs().sum((1, 2))
+    hand = xarm7.slot_tokenizers.slots.index("ee_joints")
+    assert scale_grad[hand] > 0 and scale_grad.sum() == scale_grad[hand], "only xArm7's hand tokenizer is borrowed"
     assert xarm7.image_encoder.proj.weight.grad is None
     # One joint angle is one input whoever made it: the human's hand is normalised with xArm7's statistics.
     norms = {name: policy.embodiment_modules[name].normalizer for name in ("human", "xarm7")}
