@@ -9,9 +9,9 @@ Per embodiment ``e`` the policy owns (in ``self.embodiment_modules[e]``):
   masked dimensions excluded by a boolean key-padding mask, all slots in one batched call
   (``lerobot_egox.policies.slot_tokenizers``; the human's ``ee_joints``, retargeted to a robot hand, are read by
   that robot's tokenizer with ``human_hand_tokenizer``, ``lerobot_egox.policies.human_hand``);
-- the embodiment tokenizer ``A_e``: one-query cross-attention over the dreaming sources' features (image features,
-  ``robot_joints``, ``ee_joints``, each plus a learned source embedding) giving one embodiment latent, which also
-  enters the trunk as a token;
+- the embodiment tokenizer ``A_e``: the dreaming sources' features (the image feature map pooled to a grid,
+  ``robot_joints``, ``ee_joints``), each flattened and projected by its own linear map, summed, then an MLP: one
+  embodiment latent, which also enters the trunk as a token;
 - one MLP action expert per action slot, predicting every step of the chunk (``action_head=flow``: a
   flow-matching expert sampling it, ``lerobot_egox.policies.flow_head``);
 - with dreaming, a dreaming expert predicting one latent per offset in K, and EMA teachers of the dreaming
@@ -309,7 +309,8 @@ class EmbodimentModules(nn.Module):
         return sum(self.state_slots[s] for s in self.dream_state_slots())
 
     def teacher_modules(self) -> nn.ModuleDict:
-        """The student modules the EMA teacher copies: the dreaming sources' encoders and ``A_e``."""
+        """The student modules the EMA teacher copies: the image encoder and the state slots' encoders (every
+        slot's, of which the teacher runs the dreaming sources'), and ``A_e``."""
         modules: dict[str, nn.Module] = {"embodiment_tokenizer": self.embodiment_tokenizer}
         if DREAM_IMAGE_SOURCE in self.dream_sources:
             modules["image_encoder"] = self.image_encoder
@@ -483,6 +484,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 f"tokenizer, but the policy's embodiments {list(owners)} lack {hand}: add {hand} episodes to the "
                 "training data"
             )
+        elif HAND_JOINTS_SLOT in owners[HUMAN]:
+            raise ValueError(f"the human has an {HAND_JOINTS_SLOT} tokenizer of its own; it cannot also read {hand}'s")
         else:
             owners[HUMAN][HAND_JOINTS_SLOT] = hand
         return owners
@@ -637,7 +640,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
             positions = tokenizers.positions(index)
             state_tokens = state_tokens.index_copy(1, positions, tokens)
             state_present = state_present.index_copy(1, positions, any_valid)
-        groups.append(TokenGroup(state_tokens.flatten(1, 2), state_present.repeat_interleave(k, 1)))
+        groups.append(TokenGroup.of_slots(state_tokens, state_present))
         if self.config.embodiment_token:
             if mods.embodiment_tokenizer is None:
                 groups.append(TokenGroup.absent(n, 1, d, like=images))

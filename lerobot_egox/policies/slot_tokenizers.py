@@ -5,7 +5,8 @@ tokenizer: a per-dimension MLP (:class:`SlotEncoders`) and a one-layer cross-att
 queries to the slot's dimensions (:class:`SlotAggregators`, the computation of ``TokenAggregator``). Their weights
 are stacked along a slot axis and applied with batched matrix products, so a slot costs no kernels of its own,
 which is most of a small model's time on a CPU (docs/mxt_plus.md, "Speed"). Dimensions beyond a slot's size
-never enter the attention, and their encoder weights get no gradient.
+never enter the attention: their encoder weights get a zero gradient, as do the weights of slots a batch does not
+use (separate modules had none, so AdamW's weight decay now also reaches them).
 
 ``index`` (a list of slot positions) runs the tokenizers of some slots only: the EMA teacher encodes the dreaming
 sources' slots, and a human's retargeted ``ee_joints`` go through the robot's ``ee_joints`` tokenizer.
@@ -24,7 +25,7 @@ def _stacked(tensors: list[Tensor]) -> nn.Parameter:
     return nn.Parameter(torch.stack([t.detach() for t in tensors]))
 
 
-def _pick(value: Tensor, index: list[int] | None) -> Tensor:
+def _select(value: Tensor, index: list[int] | None) -> Tensor:
     return value if index is None else value[index]
 
 
@@ -43,10 +44,10 @@ class SlotEncoders(nn.Module):
         self.dim_embedding = nn.Parameter(torch.randn(n_slots, length, dim) * 0.02)
 
     def forward(self, values: Tensor, index: list[int] | None = None) -> Tensor:
-        scale, bias = _pick(self.scale, index), _pick(self.bias, index)
+        scale, bias = _select(self.scale, index), _select(self.bias, index)
         hidden = F.silu(values.unsqueeze(-1) * scale + bias)
-        out = torch.einsum("bsld,sed->bsle", hidden, _pick(self.out_weight, index))
-        return out + _pick(self.out_bias, index).unsqueeze(1) + _pick(self.dim_embedding, index)
+        out = torch.einsum("bsld,sed->bsle", hidden, _select(self.out_weight, index))
+        return out + _select(self.out_bias, index).unsqueeze(1) + _select(self.dim_embedding, index)
 
 
 def _slot_layer_norm(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
@@ -82,9 +83,9 @@ class SlotAggregators(nn.Module):
     def forward(self, features: Tensor, padding: Tensor | None = None, index: list[int] | None = None) -> Tensor:
         batch, n_slots, length, dim = features.shape
         heads, head_dim = self.n_heads, dim // self.n_heads
-        queries = _pick(self.queries, index)
-        w_q, w_kv = _pick(self.in_weight, index).split((dim, 2 * dim), 1)
-        b_q, b_kv = _pick(self.in_bias, index).split((dim, 2 * dim), 1)
+        queries = _select(self.queries, index)
+        w_q, w_kv = _select(self.in_weight, index).split((dim, 2 * dim), 1)
+        b_q, b_kv = _select(self.in_bias, index).split((dim, 2 * dim), 1)
         q = torch.baddbmm(b_q.unsqueeze(1), queries, w_q.transpose(1, 2))
         kv = torch.einsum("bsld,sed->bsle", features, w_kv) + b_kv.unsqueeze(1)
         k, v = kv.view(batch, n_slots, length, 2, heads, head_dim).permute(3, 0, 1, 4, 2, 5)
@@ -93,16 +94,16 @@ class SlotAggregators(nn.Module):
         dropout = self.dropout if self.training else 0.0
         attended = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
         attended = attended.transpose(2, 3).reshape(batch, n_slots, -1, dim)
-        attended = torch.einsum("bsnd,sed->bsne", attended, _pick(self.out_weight, index))
-        attended = attended + _pick(self.out_bias, index).unsqueeze(1)
+        attended = torch.einsum("bsnd,sed->bsne", attended, _select(self.out_weight, index))
+        attended = attended + _select(self.out_bias, index).unsqueeze(1)
         tokens = _slot_layer_norm(
-            queries.unsqueeze(0) + attended, _pick(self.norm1_weight, index), _pick(self.norm1_bias, index)
+            queries.unsqueeze(0) + attended, _select(self.norm1_weight, index), _select(self.norm1_bias, index)
         )
-        hidden = torch.einsum("bsnd,sed->bsne", tokens, _pick(self.ffn_in_weight, index))
-        hidden = F.gelu(hidden + _pick(self.ffn_in_bias, index).unsqueeze(1))
-        out = torch.einsum("bsne,sde->bsnd", hidden, _pick(self.ffn_out_weight, index))
-        out = out + _pick(self.ffn_out_bias, index).unsqueeze(1)
-        return _slot_layer_norm(tokens + out, _pick(self.norm2_weight, index), _pick(self.norm2_bias, index))
+        hidden = torch.einsum("bsnd,sed->bsne", tokens, _select(self.ffn_in_weight, index))
+        hidden = F.gelu(hidden + _select(self.ffn_in_bias, index).unsqueeze(1))
+        out = torch.einsum("bsne,sde->bsnd", hidden, _select(self.ffn_out_weight, index))
+        out = out + _select(self.ffn_out_bias, index).unsqueeze(1)
+        return _slot_layer_norm(tokens + out, _select(self.norm2_weight, index), _select(self.norm2_bias, index))
 
 
 class SlotTokenizers(nn.Module):
@@ -135,12 +136,12 @@ class SlotTokenizers(nn.Module):
 
     def positions(self, index: list[int] | None = None) -> Tensor:
         """The places, among the layout's state slots, of the slots at ``index`` (None: all)."""
-        return _pick(self.layout_positions, index)
+        return _select(self.layout_positions, index)
 
     def gather(self, state: Tensor, mask: Tensor, index: list[int] | None = None) -> tuple[Tensor, Tensor]:
         """The slots' dimensions of (n, 105) state and mask, masked to 0, and their validity: ((n, S, L), (n, S, L)
         bool), False beyond each slot's size."""
-        dims, exists = _pick(self.dims, index), _pick(self.exists, index)
+        dims, exists = _select(self.dims, index), _select(self.exists, index)
         valid = (mask[:, dims] > 0) & exists
         return state[:, dims] * valid, valid
 
@@ -152,6 +153,6 @@ class SlotTokenizers(nn.Module):
         its zeros (finite); its tokens are then dropped."""
         values, valid = self.gather(state, mask, index)
         any_valid = valid.any(-1)
-        padding = ~(valid | (_pick(self.exists, index) & ~any_valid.unsqueeze(-1)))
+        padding = ~(valid | (_select(self.exists, index) & ~any_valid.unsqueeze(-1)))
         features = self.encoders(values, index)
         return features, valid, self.aggregators(features, padding, index), any_valid

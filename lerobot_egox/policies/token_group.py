@@ -1,7 +1,7 @@
 """Tokens that carry their presence, as Octo's ``TokenGroup`` carries its mask.
 
 A :class:`TokenGroup` is ``tokens`` (n, T, d) with ``present`` (n, T) bool. MXT+ builds one per input (the image,
-each state slot, the embodiment token), concatenates them along T and merges the groups of different embodiments
+the state slots, the embodiment token), concatenates them along T and merges the groups of different embodiments
 row by row into the batch, so the tokens and their presence can never fall out of step.
 """
 
@@ -22,12 +22,16 @@ class TokenGroup:
     present: Tensor
 
     @classmethod
-    def of(cls, tokens: Tensor, rows_present: Tensor | None = None) -> TokenGroup:
-        """``tokens`` present in the rows where ``rows_present`` ((n,) bool) holds, in every row without it."""
+    def of(cls, tokens: Tensor) -> TokenGroup:
+        """``tokens`` present in every row."""
         n, count = tokens.shape[:2]
-        if rows_present is None:
-            return cls(tokens, torch.ones(n, count, dtype=torch.bool, device=tokens.device))
-        return cls(tokens, rows_present.unsqueeze(-1).expand(n, count))
+        return cls(tokens, torch.ones(n, count, dtype=torch.bool, device=tokens.device))
+
+    @classmethod
+    def of_slots(cls, tokens: Tensor, present: Tensor) -> TokenGroup:
+        """Slots' tokens (n, S, k, d), slot after slot, each slot's ``k`` present where ``present`` (n, S) holds."""
+        n, slots, k, dim = tokens.shape
+        return cls(tokens.reshape(n, slots * k, dim), present.repeat_interleave(k, 1))
 
     @classmethod
     def absent(cls, n: int, count: int, dim: int, like: Tensor) -> TokenGroup:

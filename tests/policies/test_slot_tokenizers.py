@@ -79,10 +79,30 @@ def test_some_slots_alone_give_the_same_tokens_and_padding_positions_count_nothi
     alone = tokenizers(state, mask, index=[2])
     torch.testing.assert_close(alone[2][:, 0], full[2][:, 2], atol=ATOL, rtol=0)
     assert torch.equal(tokenizers.positions([2]), tokenizers.positions()[2:])
-    # Weights past a slot's size (robot_joints has 7 of the 16 positions) do not reach its tokens.
+    # Weights past a slot's size (robot_joints has 7 of the 16 positions) do not reach its tokens, nor their
+    # gradients.
+    encoders = tokenizers.encoders
     with torch.no_grad():
-        tokenizers.encoders.scale[1, 7:] = 1e3
-    torch.testing.assert_close(tokenizers(state, mask)[2], full[2], atol=ATOL, rtol=0)
+        for param in (encoders.scale, encoders.bias, encoders.dim_embedding):
+            param[1, 7:] = 1e3
+    tokens = tokenizers(state, mask)[2]
+    torch.testing.assert_close(tokens, full[2], atol=ATOL, rtol=0)
+    tokens.sum().backward()
+    for param in (encoders.scale, encoders.bias, encoders.dim_embedding):
+        assert param.grad[1, 7:].abs().max() == 0 and param.grad[1, :7].abs().max() > 0
+
+
+def test_attention_dropout_acts_in_training_only():
+    torch.manual_seed(0)
+    tokenizers = SlotTokenizers(SLOTS, DIM, QUERIES, HEADS, dropout=0.5)
+    state, mask = torch.randn(4, layout.STATE.size), torch.ones(4, layout.STATE.size)
+    tokenizers.train()
+    first, second = tokenizers(state, mask)[2], tokenizers(state, mask)[2]
+    assert not torch.allclose(first, second)
+    tokenizers.eval()
+    features, _, tokens, _ = tokenizers(state, mask)
+    expected = _reference_aggregator(tokenizers, 0)(features[:, 0, : SLOTS["right_ee_pose"]])
+    torch.testing.assert_close(tokens[:, 0], expected, atol=ATOL, rtol=0)
 
 
 def test_tokenizers_are_placed_in_the_layout_order():

@@ -9,7 +9,11 @@ def test_presence_follows_the_tokens_through_concatenation():
     tokens = torch.randn(3, 2, 4)
     rows = torch.tensor([True, False, True])
     group = TokenGroup.concatenate(
-        [TokenGroup.of(tokens), TokenGroup.of(tokens, rows), TokenGroup.absent(3, 1, 4, like=tokens)]
+        [
+            TokenGroup.of(tokens),
+            TokenGroup.of_slots(tokens.unsqueeze(1), rows[:, None]),
+            TokenGroup.absent(3, 1, 4, like=tokens),
+        ]
     )
     assert group.tokens.shape == (3, 5, 4)
     expected = torch.tensor([[1, 1, 1, 1, 0], [1, 1, 0, 0, 0], [1, 1, 1, 1, 0]], dtype=torch.bool)
@@ -17,8 +21,15 @@ def test_presence_follows_the_tokens_through_concatenation():
     assert torch.equal(group.tokens[:, 4], torch.zeros(3, 4))
 
 
+def test_slots_keep_their_order_and_their_presence():
+    tokens = torch.arange(3 * 2 * 1.0).view(1, 3, 2, 1).expand(2, -1, -1, -1)
+    group = TokenGroup.of_slots(tokens, torch.tensor([[True, False, True], [False, True, True]]))
+    assert group.tokens[0, :, 0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    assert group.present.tolist() == [[True, True, False, False, True, True], [False, False, True, True, True, True]]
+
+
 def test_merge_rows_puts_each_embodiments_rows_back_in_batch_order():
-    first = TokenGroup.of(torch.full((2, 3, 4), 1.0), torch.tensor([True, False]))
+    first = TokenGroup.of_slots(torch.full((2, 1, 3, 4), 1.0), torch.tensor([[True], [False]]))
     second = TokenGroup.of(torch.full((1, 3, 4), 2.0))
     merged = TokenGroup.merge_rows([(torch.tensor([0, 2]), first), (torch.tensor([1]), second)], batch_size=3)
     assert merged.tokens[:, 0, 0].tolist() == [1.0, 2.0, 1.0]
