@@ -8,8 +8,9 @@ then evaluates ``--curve-points`` checkpoints spread over the run, the last incl
 checkpoint on the collection seeds (the demonstrated scenes): success there but not on new seeds points at data,
 failure on both at what the policy learned from its demos (capacity, samples seen, chunking, control). Prints, per
 policy and checkpoint: steps, samples seen, success rate with its 95% Wilson interval and the mean task score;
-writes ``results.json`` under ``--out``. Policies train one after the other, never side by side, so each gets the
-machine alike. Stages already done under ``--out`` are skipped.
+writes ``results.json`` under ``--out``, keeping the rows of earlier runs there with other settings. Policies
+train one after the other, never side by side, so each gets the machine alike. Stages already done under
+``--out`` are skipped.
 
 With ``--pretrain`` each policy is first pretrained on a mixture of other (embodiment, task) pairs
 (``--pretrain-demos`` each, merged with ``egox-merge``, ``--pretrain-steps`` steps), then finetuned on the target's
@@ -137,6 +138,12 @@ def _train(
     return record
 
 
+def _row_key(row: dict) -> tuple:
+    """What makes two result rows the same measurement."""
+    settings = ("target", "policy", "extra_args", "demos", "minutes", "steps_limit", "pretrain", "pretrain_steps")
+    return (*(str(row.get(k)) for k in settings), row.get("step"), row.get("eval_seeds"))
+
+
 def _spread(steps: list[str], points: int) -> list[str]:
     """``points`` checkpoint folders evenly spread over the run, the last included."""
     if points >= len(steps):
@@ -201,7 +208,9 @@ def main() -> None:
         parser.error("--retarget-hand retargets the human demos of a --pretrain mixture, which has none")
 
     out = args.out.absolute()
-    rows = []
+    results = out / "results.json"
+    earlier = json.loads(results.read_text()) if results.exists() else []
+    rows: list[dict] = []
     print(f"{'target':<12} {'policy':<9} {'step':>6} {'samples':>8} {'success % (95% CI)':>20} {'score':>6} eval seeds")
     for target in args.targets.split(","):
         embodiment, task = target.split(":")
@@ -273,7 +282,8 @@ def main() -> None:
                     f"{row['score']:>6.3f} {row['eval_seeds']}",
                     flush=True,
                 )
-                (out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
+                kept = [r for r in earlier if _row_key(r) not in {_row_key(new) for new in rows}]
+                results.write_text(json.dumps(kept + rows, indent=2) + "\n")
 
 
 if __name__ == "__main__":
