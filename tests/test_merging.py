@@ -20,6 +20,7 @@ from lerobot_egox.validation import validate_dataset
 
 VIDEO_FILE = f"videos/{layout.IMAGE_KEY}/chunk-000/file-000.mp4"
 STARTUP_TIMEOUT_S = 120  # importing torch and LeRobot in a fresh interpreter on a loaded 2-core machine
+INTERRUPT_ATTEMPTS = 5  # merges started to catch one with the interrupt inside its staging step
 
 
 @pytest.fixture(scope="module")
@@ -109,13 +110,18 @@ def test_an_interrupted_merge_leaves_nothing(inputs, tmp_path):
         os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])
     )
     command = [sys.executable, "-m", "lerobot_egox.scripts.merge", "--roots", *map(str, inputs), "--out", str(out)]
-    merge = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + STARTUP_TIMEOUT_S
-    while not list(tmp_path.glob(".m.partial-*")) and merge.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.005)
-    assert merge.poll() is None, "the merge ended before its staging directory was seen"
-    merge.send_signal(signal.SIGINT)
-    _, err = merge.communicate(timeout=STARTUP_TIMEOUT_S)
+    for _ in range(INTERRUPT_ATTEMPTS):
+        merge = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while not list(tmp_path.glob(".m.partial-*")) and merge.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert merge.poll() is None, "the merge ended before its staging directory was seen"
+        merge.send_signal(signal.SIGINT)
+        _, err = merge.communicate(timeout=STARTUP_TIMEOUT_S)
+        if merge.returncode != 0:
+            break
+        # The merge published before the signal arrived (the staging window is short): try again.
+        shutil.rmtree(out)
     assert merge.returncode == EXIT_INTERRUPTED, err
     assert err.strip().splitlines()[-1] == f"egox-merge: interrupted; nothing was written to {out}"
     assert "Traceback" not in err
