@@ -20,7 +20,7 @@ from lerobot_egox.validation import validate_dataset
 
 VIDEO_FILE = f"videos/{layout.IMAGE_KEY}/chunk-000/file-000.mp4"
 STARTUP_TIMEOUT_S = 120  # importing torch and LeRobot in a fresh interpreter on a loaded 2-core machine
-INTERRUPT_ATTEMPTS = 5  # merges started to catch one with the interrupt inside its staging step
+INTERRUPT_ATTEMPTS = 20  # merges started to catch one with the interrupt inside its staging step
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +114,7 @@ def test_an_interrupted_merge_leaves_nothing(inputs, tmp_path):
         merge = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
         while not list(tmp_path.glob(".m.partial-*")) and merge.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.005)
+            time.sleep(0.0005)
         assert merge.poll() is None, "the merge ended before its staging directory was seen"
         merge.send_signal(signal.SIGINT)
         _, err = merge.communicate(timeout=STARTUP_TIMEOUT_S)
