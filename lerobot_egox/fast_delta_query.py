@@ -14,7 +14,7 @@ converts only its own column. The transform is column-wise, so items are identic
 ``*_is_pad``); when the table carries any other format or transform the reader defers to LeRobot's own query.
 
 ``install()`` (called when ``lerobot_egox`` is imported) makes ``LeRobotDataset`` build this reader, only for the
-lerobot versions it was verified on (``VERIFIED_LEROBOT_VERSIONS``); otherwise it does nothing. Set
+lerobot versions it was verified on (``lerobot_versions.VERIFIED_LEROBOT_VERSIONS``); otherwise it does nothing. Set
 ``LEROBOT_EGOX_STOCK_DATASET_READER=1`` to keep LeRobot's reader. A DataLoader worker started with ``spawn``
 (lerobot-train's default) unpickles the reader by its class, which imports this package there too.
 
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import logging
 import os
-from importlib.metadata import version
 from typing import Any
 
 import datasets
@@ -37,13 +36,10 @@ import torch
 from lerobot.datasets import lerobot_dataset
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.io_utils import hf_transform_to_torch
-from packaging.specifiers import SpecifierSet
-from packaging.version import Version
+
+from lerobot_egox.lerobot_versions import lerobot_version_is_verified
 
 logger = logging.getLogger(__name__)
-
-VERIFIED_LEROBOT_VERSIONS = SpecifierSet(">=0.6.0,<0.7")
-"""lerobot versions whose ``DatasetReader`` queries this reader was checked to reproduce item for item."""
 
 STOCK_READER_ENV = "LEROBOT_EGOX_STOCK_DATASET_READER"
 """Environment variable; ``1`` keeps LeRobot's own reader."""
@@ -113,16 +109,10 @@ def is_installed() -> bool:
 def install() -> bool:
     """Make ``LeRobotDataset`` build ``ColumnViewDatasetReader`` on verified lerobot versions; return whether it
     does. Datasets built before keep their reader."""
-    installed_version = version("lerobot")
     if os.environ.get(STOCK_READER_ENV) == "1":
         logger.info("%s=1: LeRobot's own dataset reader is kept", STOCK_READER_ENV)
         return False
-    if Version(installed_version) not in VERIFIED_LEROBOT_VERSIONS:
-        logger.info(
-            "lerobot %s is not one of %s: LeRobot's own dataset reader is kept",
-            installed_version,
-            VERIFIED_LEROBOT_VERSIONS,
-        )
+    if not lerobot_version_is_verified("dataset reader"):
         return False
     if lerobot_dataset.DatasetReader not in (DatasetReader, ColumnViewDatasetReader):
         logger.info("LeRobotDataset already builds %s: it is kept", lerobot_dataset.DatasetReader.__qualname__)

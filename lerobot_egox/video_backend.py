@@ -4,6 +4,10 @@ LeRobot 0.6.1 picks its decoder in ``lerobot.utils.import_utils.get_safe_default
 ``import torchcodec`` works, else pyav, logging torchcodec's whole import error (about 110 lines of library-loading
 tracebacks when no system FFmpeg is installed) on every dataset it opens. Where torchcodec cannot load, this module
 marks it as absent, so LeRobot takes pyav at once and quietly; where it loads, nothing changes.
+
+Hugging Face ``datasets`` records at its import whether torchcodec is installed (``datasets.config.
+TORCHCODEC_AVAILABLE``) and then imports ``torchcodec.decoders`` whenever ``torchcodec`` is in ``sys.modules``; where
+``datasets`` was imported first, the flag is set to what is true here, that torchcodec cannot be used.
 """
 
 from __future__ import annotations
@@ -38,6 +42,9 @@ def use_pyav_when_torchcodec_cannot_load() -> bool:
             "torchcodec cannot be loaded (%s: %s); LeRobot decodes videos with pyav", type(err).__name__, first_line
         )
         sys.modules[TORCHCODEC] = None  # find_spec and import now report torchcodec as absent
+        datasets_config = sys.modules.get("datasets.config")
+        if datasets_config is not None:
+            datasets_config.TORCHCODEC_AVAILABLE = False
         logging.getLogger(LEROBOT_DECODER_LOGGER).addFilter(_drop_pyav_fallback_notice)
         return True
     return False

@@ -16,7 +16,7 @@ from lerobot.datasets.io_utils import hf_transform_to_torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy_config
 
-from lerobot_egox import fast_delta_query, layout
+from lerobot_egox import fast_delta_query, layout, lerobot_versions
 from lerobot_egox.synthetic import write_synthetic_dataset
 
 REPO_ID = "local/xarm7_g1"
@@ -152,7 +152,7 @@ def test_spawned_worker_unpickles_the_column_view_reader(two_embodiment_dataset,
 
 @pytest.mark.parametrize(("lerobot_version", "installed"), [("0.6.1", True), ("0.6.3", True), ("0.7.0", False)])
 def test_installed_only_on_verified_lerobot_versions(stock_reader_first, monkeypatch, lerobot_version, installed):
-    monkeypatch.setattr(fast_delta_query, "version", lambda _: lerobot_version)
+    monkeypatch.setattr(lerobot_versions, "version", lambda _: lerobot_version)
     assert fast_delta_query.install() is installed
     assert fast_delta_query.is_installed() is installed
 

@@ -35,3 +35,18 @@ def test_lerobot_reads_videos_without_the_torchcodec_error_page_and_keeps_a_work
     else:
         assert backend == "pyav"
         assert TORCHCODEC_ERROR_PAGE not in probe.stderr and "falling back to 'pyav'" not in probe.stderr
+
+
+def test_datasets_imported_first_still_writes_and_reads(tmp_path):
+    """``datasets`` imported before this package (as in a script that imports LeRobot first) must not try to import
+    the torchcodec that was marked absent, which it does when it casts the rows it writes."""
+    probe = run_python(
+        "from lerobot.datasets.lerobot_dataset import LeRobotDataset\n"
+        "import lerobot_egox\n"
+        "from lerobot_egox.synthetic import write_synthetic_dataset\n"
+        f"root = write_synthetic_dataset({str(tmp_path / 'd')!r}, embodiments=('xarm7',), episodes=1, frames=4)\n"
+        "dataset = LeRobotDataset('local/d', root=root)\n"
+        "print(len(dataset), tuple(dataset[0]['observation.images.main'].shape))\n"
+    )
+    assert probe.returncode == 0, probe.stderr[-3000:]
+    assert probe.stdout.split("\n")[-2] == "4 (3, 32, 32)"

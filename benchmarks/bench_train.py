@@ -1,0 +1,262 @@
+"""End-to-end training speed: the stock ``lerobot-train``'s own samples/s, data loading included, side by side.
+
+MXT+, MXT, stock ACT cut down for CPU (dim 256, feedforward 1024, chunk 30) and stock ACT at its defaults
+(pretrained backbone weights null, which downloads nothing) train on the same generated EgoX dataset (xarm7 + g1,
+96x96 video) at the same batch size, in interleaved rounds, for every DataLoader worker count and torch thread count
+asked for. A run's samples/s is LeRobot's own ``smp/s`` formula, batch / (``updt_s`` + ``data_s``), from the log
+windows after the first (start-up), recomputed from the logged times because ``smp/s`` is printed rounded to an
+integer. Peak memory is the largest proportional set size (PSS: shared pages split between the processes) summed
+over the run's process tree (lerobot-train and its DataLoader workers), sampled every 0.5 s. ``--decoders
+sparse,stock`` also runs every setting with LeRobot's own video decoding (``LEROBOT_EGOX_STOCK_VIDEO_DECODER=1``)
+next to the sparse decoding that importing ``lerobot_egox`` installs.
+
+    .venv/bin/python benchmarks/bench_train.py                                  # 2 workers, 1 and 2 threads
+    .venv/bin/python benchmarks/bench_train.py --workers 4 --threads 0          # LeRobot's defaults
+    .venv/bin/python benchmarks/bench_train.py --policies mxt_plus,mxt --rounds 3 --json out.json
+    .venv/bin/python benchmarks/bench_train.py --policies mxt_plus,mxt --threads 1 --decoders sparse,stock
+
+``--threads 0`` leaves ``OMP_NUM_THREADS`` unset (torch then uses one thread per core).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+REPO_ID = "local/bench_train"
+MEMORY_POLL_S = 0.5
+LOG_WINDOW = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
+# Steps per log window, so that every window lasts a few seconds: MXT+ and MXT take about 0.1 s per step at batch 32
+# on 2 cores, ACT cut down 1 s, ACT at its defaults 4 s.
+LOG_FREQ = {"mxt_plus": 20, "mxt": 20, "act_cpu": 5, "act": 3}
+DECODERS = ("sparse", "stock")
+
+
+def policy_args(policy: str) -> tuple[str, ...]:
+    """lerobot-train's policy flags of ``policy`` (``act_cpu``: ACT as the cpu plan trains it)."""
+    from lerobot_egox.experiment.plans import CPU_POLICY_ARGS
+
+    if policy == "act":
+        return ("--policy.type=act", "--policy.pretrained_backbone_weights=null")
+    if policy == "act_cpu":
+        return CPU_POLICY_ARGS["act"]
+    if policy in CPU_POLICY_ARGS:
+        return CPU_POLICY_ARGS[policy]
+    raise SystemExit(f"unknown policy {policy!r}: mxt_plus, mxt, act_cpu or act")
+
+
+class PeakMemory:
+    """The largest PSS summed over a process and its descendants, sampled in a thread while the process runs."""
+
+    def __init__(self, pid: int) -> None:
+        self.peak_bytes = 0
+        self._root = psutil.Process(pid)
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+
+    def _poll(self) -> None:
+        while not self._done.wait(MEMORY_POLL_S):
+            total = 0
+            try:
+                processes = [self._root, *self._root.children(recursive=True)]
+            except psutil.NoSuchProcess:
+                return
+            for process in processes:
+                try:
+                    total += process.memory_full_info().pss
+                except (psutil.NoSuchProcess, psutil.AccessDenied):
+                    continue
+            self.peak_bytes = max(self.peak_bytes, total)
+
+    def stop(self) -> float:
+        """Stop sampling; the peak in MB."""
+        self._done.set()
+        self._thread.join()
+        return self.peak_bytes / 2**20
+
+
+def run_lerobot_train(
+    policy: str, root: Path, out: Path, workers: int, threads: int, decoder: str, args: argparse.Namespace
+) -> dict[str, float]:
+    """One stock lerobot-train run: samples/s of the windows after the first, and the peak memory."""
+    from lerobot_egox.commands import lerobot_train_command
+
+    log_freq = LOG_FREQ[policy]
+    command = lerobot_train_command(
+        root,
+        out,
+        policy_args(policy),
+        steps=log_freq * (args.windows + 1),
+        batch_size=args.batch_size,
+        repo_id=REPO_ID,
+        num_workers=workers,
+        log_freq=log_freq,
+    )
+    command.append("--save_checkpoint=false")
+    from lerobot_egox.sparse_video_decoding import STOCK_DECODER_ENV
+
+    env = dict(os.environ)
+    env.pop(STOCK_DECODER_ENV, None)
+    if decoder == "stock":
+        env[STOCK_DECODER_ENV] = "1"
+    if threads:
+        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
+    else:
+        env.pop("OMP_NUM_THREADS", None)
+        env.pop("MKL_NUM_THREADS", None)
+    start = time.perf_counter()
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    memory = PeakMemory(process.pid)
+    log, _ = process.communicate()
+    peak_mb = memory.stop()
+    wall_s = time.perf_counter() - start
+    if process.returncode != 0:
+        raise RuntimeError(f"lerobot-train {policy} (workers {workers}, threads {threads}) failed:\n{log[-3000:]}")
+    windows = [(float(update), float(data)) for update, data in LOG_WINDOW.findall(log)]
+    if len(windows) != args.windows + 1:
+        raise RuntimeError(
+            f"lerobot-train {policy} logged {len(windows)} windows, not {args.windows + 1}:\n{log[-2000:]}"
+        )
+    steady = windows[1:]
+    return {
+        "samples_per_s": statistics.mean(args.batch_size / (update + data) for update, data in steady),
+        "update_s": statistics.mean(update for update, _ in steady),
+        "data_s": statistics.mean(data for _, data in steady),
+        "peak_pss_mb": peak_mb,
+        "wall_s": wall_s,
+    }
+
+
+def write_dataset(root: Path, args: argparse.Namespace) -> None:
+    from lerobot_egox.synthetic import write_synthetic_dataset
+
+    write_synthetic_dataset(
+        root,
+        embodiments=tuple(args.embodiments.split(",")),
+        episodes=args.episodes,
+        frames=args.frames,
+        image_size=(args.image_size, args.image_size),
+        seed=0,
+        repo_id=REPO_ID,
+    )
+
+
+def bench(root: Path, args: argparse.Namespace) -> list[dict]:
+    """Every (policy, workers, threads, decoder) in each round, in the same order; the median over rounds of each
+    figure."""
+    settings = [(p, w, t, d) for p in args.policies for w in args.workers for t in args.threads for d in args.decoders]
+    runs: dict[tuple[str, int, int, str], list[dict]] = {setting: [] for setting in settings}
+    with tempfile.TemporaryDirectory() as tmp:
+        for round_index in range(args.rounds):
+            for policy, workers, threads, decoder in settings:
+                out = Path(tmp) / f"{policy}-w{workers}-t{threads}-{decoder}-{round_index}"
+                run = run_lerobot_train(policy, root, out, workers, threads, decoder, args)
+                runs[policy, workers, threads, decoder].append(run)
+                print(
+                    f"  round {round_index} {policy} workers={workers} threads={threads or 'default'} {decoder}: "
+                    f"{run['samples_per_s']:.1f} samples/s, peak {run['peak_pss_mb']:.0f} MB",
+                    flush=True,
+                )
+    rows = []
+    for (policy, workers, threads, decoder), results in runs.items():
+        row = {"policy": policy, "workers": workers, "threads": threads, "decoder": decoder, "rounds": len(results)}
+        for key in results[0]:
+            row[key] = statistics.median(r[key] for r in results)
+        row["samples_per_s_runs"] = [r["samples_per_s"] for r in results]
+        rows.append(row)
+    return rows
+
+
+def report(rows: list[dict], args: argparse.Namespace) -> None:
+    print(f"\nlerobot-train, batch {args.batch_size}, samples/s (median of {args.rounds} rounds) and peak PSS:")
+    print(
+        f"  {'policy':9} {'workers':>7} {'threads':>7} {'decoder':>7} {'samples/s':>9} {'updt_s':>7} {'data_s':>7} "
+        f"{'peak MB':>8}"
+    )
+    for row in rows:
+        print(
+            f"  {row['policy']:9} {row['workers']:7d} {row['threads'] or 'default':>7} {row['decoder']:>7} "
+            f"{row['samples_per_s']:9.1f} {row['update_s']:7.3f} {row['data_s']:7.3f} {row['peak_pss_mb']:8.0f}"
+        )
+    if len(args.decoders) > 1:
+        print("\nSparse over stock video decoding (samples/s ratio):")
+        rates = {(r["policy"], r["workers"], r["threads"], r["decoder"]): r["samples_per_s"] for r in rows}
+        for policy, workers, threads, decoder in rates:
+            if decoder == "sparse":
+                ratio = rates[policy, workers, threads, "sparse"] / rates[policy, workers, threads, "stock"]
+                print(f"  {policy:9} workers={workers} threads={threads or 'default'}: {ratio:.2f}x")
+    best = {}
+    for row in rows:
+        if (
+            row["decoder"] == args.decoders[0]
+            and row["samples_per_s"] > best.get(row["policy"], {"samples_per_s": 0.0})["samples_per_s"]
+        ):
+            best[row["policy"]] = row
+    print(f"\nEach policy at its fastest setting ({args.decoders[0]} decoding):")
+    for policy, row in best.items():
+        print(
+            f"  {policy:9} {row['samples_per_s']:7.1f} samples/s (workers {row['workers']}, threads {row['threads']})"
+        )
+    if "mxt_plus" in best:
+        mxt_plus = best["mxt_plus"]["samples_per_s"]
+        for policy in ("mxt", "act_cpu", "act"):
+            if policy in best:
+                ratio = mxt_plus / best[policy]["samples_per_s"]
+                print(f"  mxt_plus / {policy}: {ratio:.2f}x")
+        if "mxt" in best:
+            extra = best["mxt"]["samples_per_s"] / mxt_plus - 1.0
+            print(f"  dreaming adds {100 * extra:.0f}% to MXT's time per sample")
+    print(f"\nload average (1, 5, 15 min) at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+def _int_list(text: str) -> list[int]:
+    return [int(x) for x in text.split(",")]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policies", default="mxt_plus,mxt,act_cpu,act", help="of mxt_plus, mxt, act_cpu, act")
+    parser.add_argument("--workers", type=_int_list, default=[2], help="DataLoader worker counts, comma-separated")
+    parser.add_argument("--threads", type=_int_list, default=[1, 2], help="torch threads; 0: torch's default")
+    parser.add_argument("--decoders", default="sparse", help="video decoding: sparse, stock or both (sparse,stock)")
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--windows", type=int, default=4, help="timed log windows per run, after the first")
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--embodiments", default="xarm7,g1")
+    parser.add_argument("--episodes", type=int, default=4, help="per embodiment")
+    parser.add_argument("--frames", type=int, default=100, help="per episode")
+    parser.add_argument("--image-size", type=int, default=96)
+    parser.add_argument("--json", type=Path, help="also write the rows here")
+    args = parser.parse_args(argv)
+    args.policies = args.policies.split(",")
+    args.decoders = args.decoders.split(",")
+    if not set(args.decoders) <= set(DECODERS):
+        raise SystemExit(f"--decoders takes {', '.join(DECODERS)}, got {args.decoders}")
+    for policy in args.policies:
+        policy_args(policy)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "data"
+        write_dataset(root, args)
+        rows = bench(root, args)
+    report(rows, args)
+    if args.json:
+        settings = {k: v for k, v in vars(args).items() if k != "json"}
+        args.json.write_text(json.dumps({"settings": settings, "rows": rows}, indent=2, default=str) + "\n")
+
+
+if __name__ == "__main__":
+    main()

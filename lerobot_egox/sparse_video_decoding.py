@@ -1,0 +1,140 @@
+"""Decoding only the frames a LeRobot 0.6.x dataset item asks for, with pyav.
+
+Asked for the frames at several timestamps (MXT+'s observations at offsets ``[0, 5, 10]``), LeRobot 0.6.1's pyav
+decoder (``video_utils.decode_video_frames_pyav``) seeks once to the keyframe before the first, decodes every frame
+up to the last, and converts each decoded frame to an RGB tensor, to keep the closest frame to each timestamp: 11 to
+12 decodes and conversions for three frames of a 15 fps video with a keyframe every 2 frames (LeRobot's encoding).
+
+:func:`decode_video_frames_pyav_sparse` returns the same tensor. It decodes the sorted timestamps in runs, each
+from one seek to the keyframe before its first timestamp (as LeRobot seeks for the first of all): the next timestamp
+continues the current run when it is no farther ahead than the run's own seek had to decode (a new seek would cost
+about as much), else it starts a new run. Every run decodes each frame from its seek on, so every timestamp's two
+neighbouring frames (the last before it and the first at or after it, the only candidates for the closest frame)
+are decoded however the runs fall, and LeRobot's own selection over the decoded frames (L1 distance, first of
+equals, the same tolerance error) picks the same frames. Only the picked frames are converted to RGB.
+
+``install()`` (called when ``lerobot_egox`` is imported) makes LeRobot's dataset reader
+(``lerobot.datasets.dataset_reader``, which ``LeRobotDataset[i]`` uses) call :func:`decode_video_frames_sparse`,
+which takes this path for the ``pyav`` backend and RGB videos, on the lerobot versions it was verified on
+(``lerobot_versions.VERIFIED_LEROBOT_VERSIONS``), and hands every other call (torchcodec, depth videos) to LeRobot's
+``decode_video_frames`` unchanged. Set ``LEROBOT_EGOX_STOCK_VIDEO_DECODER=1`` to keep LeRobot's. A DataLoader worker
+started with ``spawn`` gets it where it imports ``lerobot_egox``: with the column-view dataset reader
+(``fast_delta_query``), whose class it unpickles.
+
+The upstream fix is the same change inside ``decode_video_frames_pyav``: keep the decoded ``av.VideoFrame`` objects
+and convert only the selected ones, and seek again for a timestamp that lies farther ahead than a seek costs.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import av
+import torch
+from lerobot.datasets import dataset_reader
+from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames
+
+from lerobot_egox.lerobot_versions import lerobot_version_is_verified
+
+logger = logging.getLogger(__name__)
+
+STOCK_DECODER_ENV = "LEROBOT_EGOX_STOCK_VIDEO_DECODER"
+"""Environment variable; ``1`` keeps LeRobot's own video decoding."""
+
+PYAV_BACKEND = "pyav"
+
+
+def decode_video_frames_pyav_sparse(
+    video_path: Path | str, timestamps: Sequence[float], tolerance_s: float, return_uint8: bool = False
+) -> torch.Tensor:
+    """The frames of an RGB video closest to ``timestamps``, as ``decode_video_frames_pyav`` returns them
+    ((len(timestamps), C, H, W); uint8, or float32 in [0, 1]), decoding only what they need."""
+    video_path = str(video_path)
+    loaded_ts: list[float] = []
+    loaded_frames: list[av.VideoFrame] = []
+    with av.open(video_path) as container:
+        stream = container.streams.video[0]
+        decoded = None  # the frames of the current run, from its seek on
+        landed_ts = run_end_ts = 0.0  # where the current run's seek landed, and its last decoded frame
+        for query in sorted(set(timestamps)):
+            if decoded is not None and run_end_ts >= query:
+                continue  # the run has decoded past it, and everything before since its seek
+            if decoded is None or query - run_end_ts > run_end_ts - landed_ts:
+                container.seek(round(query / stream.time_base) - 1, backward=True, any_frame=False, stream=stream)
+                decoded, landed_ts = container.decode(stream), None
+            for frame in decoded:
+                if frame.pts is None:
+                    continue
+                current_ts = float(frame.pts * stream.time_base)
+                landed_ts = current_ts if landed_ts is None else landed_ts
+                run_end_ts = current_ts
+                if not loaded_ts or current_ts > loaded_ts[-1]:
+                    loaded_ts.append(current_ts)
+                    loaded_frames.append(frame)
+                if current_ts >= query:
+                    break
+            landed_ts = run_end_ts if landed_ts is None else landed_ts
+    if not loaded_frames:
+        raise FrameTimestampError(
+            f"No frames could be decoded from {video_path} in the timestamp range [{min(timestamps)}, "
+            f"{max(timestamps)}]."
+        )
+    query_ts = torch.tensor(list(timestamps))
+    loaded_ts_t = torch.tensor(loaded_ts)
+    distance, closest = torch.cdist(query_ts[:, None], loaded_ts_t[:, None], p=1).min(1)
+    within_tolerance = distance < tolerance_s
+    if not within_tolerance.all():
+        raise FrameTimestampError(
+            f"One or several query timestamps violate the tolerance ({distance[~within_tolerance]} > "
+            f"{tolerance_s=}): the closest frame in the video is too far away in time."
+            f"\nqueried timestamps: {query_ts}\nloaded timestamps: {loaded_ts_t}\nvideo: {video_path}\nbackend: pyav"
+        )
+    converted: dict[int, torch.Tensor] = {}
+    for index in closest.tolist():
+        if index not in converted:
+            rgb = loaded_frames[index].to_ndarray(format="rgb24")
+            converted[index] = torch.from_numpy(rgb).permute(2, 0, 1).contiguous()
+    frames = torch.stack([converted[index] for index in closest.tolist()])
+    return frames if return_uint8 else frames.type(torch.float32) / 255
+
+
+def decode_video_frames_sparse(
+    video_path: Path | str,
+    timestamps: list[float],
+    tolerance_s: float,
+    backend: str | None = None,
+    return_uint8: bool = False,
+    is_depth: bool = False,
+) -> torch.Tensor:
+    """LeRobot's ``decode_video_frames``, with :func:`decode_video_frames_pyav_sparse` for pyav and RGB videos."""
+    if backend == PYAV_BACKEND and not is_depth:
+        return decode_video_frames_pyav_sparse(video_path, timestamps, tolerance_s, return_uint8=return_uint8)
+    return decode_video_frames(video_path, timestamps, tolerance_s, backend, return_uint8, is_depth)
+
+
+def is_installed() -> bool:
+    """Whether LeRobot's dataset reader decodes with :func:`decode_video_frames_sparse`."""
+    return dataset_reader.decode_video_frames is decode_video_frames_sparse
+
+
+def install() -> bool:
+    """Make LeRobot's dataset reader decode with :func:`decode_video_frames_sparse` on verified lerobot versions;
+    return whether it does."""
+    if os.environ.get(STOCK_DECODER_ENV) == "1":
+        logger.info("%s=1: LeRobot's own video decoding is kept", STOCK_DECODER_ENV)
+        return False
+    if not lerobot_version_is_verified("video decoding"):
+        return False
+    if dataset_reader.decode_video_frames not in (decode_video_frames, decode_video_frames_sparse):
+        logger.info("LeRobot's dataset reader already decodes with another function: it is kept")
+        return False
+    dataset_reader.decode_video_frames = decode_video_frames_sparse
+    return True
+
+
+def uninstall() -> None:
+    """Make LeRobot's dataset reader decode with LeRobot's own ``decode_video_frames`` again."""
+    dataset_reader.decode_video_frames = decode_video_frames

@@ -1,0 +1,166 @@
+"""Sparse pyav decoding returns exactly LeRobot's own frames and items, and is installed only where verified."""
+
+from __future__ import annotations
+
+import pickle
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.video import VideoEncoderConfig
+from lerobot.datasets import dataset_reader
+from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames_pyav, encode_video_frames
+from lerobot.policies.factory import make_policy_config
+from PIL import Image
+
+from lerobot_egox import fast_delta_query, lerobot_versions, sparse_video_decoding
+from lerobot_egox.sparse_video_decoding import decode_video_frames_pyav_sparse
+
+FPS = 15
+FRAMES = 60
+TOLERANCE_S = 1e-4  # LeRobot's default tolerance
+
+
+@pytest.fixture
+def stock_decoder_first():
+    """Tests start with LeRobot's decoding and leave the package's installation as they found it."""
+    was_installed = sparse_video_decoding.is_installed()
+    sparse_video_decoding.uninstall()
+    yield
+    if was_installed:
+        assert sparse_video_decoding.install()
+    else:
+        sparse_video_decoding.uninstall()
+
+
+@pytest.fixture(
+    scope="module", params=[("libsvtav1", 2), ("libsvtav1", 12), ("h264", 7)], ids=lambda p: f"{p[0]}-g{p[1]}"
+)
+def video(request, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A video written by LeRobot's encoder, each frame different (its grey level and a white square's place), with
+    keyframes every
+    ``g`` frames: LeRobot's default (AV1, 2), a longer AV1 GOP, and H.264 (with B-frames: decode order is not
+    presentation order)."""
+    vcodec, gop = request.param
+    folder = tmp_path_factory.mktemp(f"frames_{vcodec}_{gop}")
+    for index in range(FRAMES):
+        image = np.full((32, 32, 3), (index * 37) % 200, dtype=np.uint8)
+        row, column = divmod(index % 16, 4)
+        image[8 * row : 8 * row + 8, 8 * column : 8 * column + 8] = 255
+        Image.fromarray(image).save(folder / f"frame-{index:06d}.png")
+    path = folder / "video.mp4"
+    encode_video_frames(folder, path, FPS, VideoEncoderConfig(vcodec=vcodec, g=gop))
+    with av.open(str(path)) as container:
+        keyframes = [frame.key_frame for frame in container.decode(video=0)]
+    assert len(keyframes) == FRAMES and FRAMES // gop <= sum(keyframes) <= FRAMES / 2  # x264 adds some at cuts
+    return path
+
+
+def _query_sets() -> list[list[float]]:
+    """MXT+'s offsets [0, 5, 10] and ACT's single frame from random starts, both ends of the video, the clamped
+    repeats LeRobot queries next to an episode's end, unsorted queries, queries between frames (within tolerance),
+    and runs that cross several keyframes."""
+    rng = random.Random(0)
+    last = (FRAMES - 1) / FPS
+    sets = [[(start + offset) / FPS for offset in (0, 5, 10)] for start in rng.sample(range(FRAMES - 10), 12)]
+    sets += [[start / FPS] for start in rng.sample(range(FRAMES), 6)]
+    sets += [[0.0], [last], [0.0, last], [last, last, last], [50 / FPS, last, last], [40 / FPS, 3 / FPS, 20 / FPS]]
+    sets += [[(7 + 0.4e-4 * FPS) / FPS], [offset / FPS for offset in range(20, 50, 3)]]
+    return sets
+
+
+@pytest.mark.parametrize("return_uint8", [True, False])
+def test_frames_identical_to_lerobot_pyav(video: Path, return_uint8: bool):
+    for timestamps in _query_sets():
+        expected = decode_video_frames_pyav(video, timestamps, TOLERANCE_S, return_uint8=return_uint8)
+        actual = decode_video_frames_pyav_sparse(video, timestamps, TOLERANCE_S, return_uint8=return_uint8)
+        assert actual.dtype == expected.dtype, timestamps
+        assert torch.equal(actual, expected), timestamps
+    # the frames differ from each other, so a wrong pick would show
+    frames = decode_video_frames_pyav_sparse(video, [i / FPS for i in range(FRAMES)], TOLERANCE_S, return_uint8=True)
+    assert all(not torch.equal(frames[i], frames[i + 1]) for i in range(FRAMES - 1))
+
+
+def test_timestamp_between_frames_beyond_tolerance_raises_as_lerobot_does(video: Path):
+    timestamps = [3 / FPS, 3.5 / FPS]
+    with pytest.raises(FrameTimestampError):
+        decode_video_frames_pyav(video, timestamps, TOLERANCE_S)
+    with pytest.raises(FrameTimestampError, match="violate the tolerance"):
+        decode_video_frames_pyav_sparse(video, timestamps, TOLERANCE_S)
+
+
+def _delta_timestamps(policy_type: str, root: Path) -> dict[str, list[float]]:
+    kwargs = {"pretrained_backbone_weights": None} if policy_type == "act" else {}
+    config = make_policy_config(policy_type, device="cpu", push_to_hub=False, **kwargs)
+    return resolve_delta_timestamps(config, LeRobotDatasetMetadata("local/xarm7_g1", root=root))
+
+
+@pytest.mark.parametrize("policy_type", ["mxt_plus", "act"])
+def test_dataset_items_identical_to_lerobot_decoding(two_embodiment_dataset, stock_decoder_first, policy_type):
+    """Every item of a two-episode-per-embodiment dataset, delta timestamps clamped at both episode ends included."""
+    delta_timestamps = _delta_timestamps(policy_type, two_embodiment_dataset)
+    dataset = LeRobotDataset("local/xarm7_g1", root=two_embodiment_dataset, delta_timestamps=delta_timestamps)
+    key = "observation.images.main"
+    expected = [dataset[i][key] for i in range(len(dataset))]
+    assert sparse_video_decoding.install()
+    assert dataset_reader.decode_video_frames is sparse_video_decoding.decode_video_frames_sparse
+    for i in range(len(dataset)):
+        assert torch.equal(dataset[i][key], expected[i]), i
+
+
+def test_other_backends_and_depth_go_to_lerobot(monkeypatch):
+    calls = []
+    monkeypatch.setattr(sparse_video_decoding, "decode_video_frames", lambda *args: calls.append(args) or "lerobot")
+    monkeypatch.setattr(sparse_video_decoding, "decode_video_frames_pyav_sparse", lambda *a, **k: "sparse")
+    assert sparse_video_decoding.decode_video_frames_sparse("v.mp4", [0.0], 1e-4, "torchcodec") == "lerobot"
+    assert sparse_video_decoding.decode_video_frames_sparse("v.mp4", [0.0], 1e-4, "pyav", is_depth=True) == "lerobot"
+    assert sparse_video_decoding.decode_video_frames_sparse("v.mp4", [0.0], 1e-4, "pyav") == "sparse"
+    assert [call[3] for call in calls] == ["torchcodec", "pyav"]
+
+
+@pytest.mark.parametrize(("lerobot_version", "installed"), [("0.6.1", True), ("0.7.0", False)])
+def test_installed_only_on_verified_lerobot_versions(stock_decoder_first, monkeypatch, lerobot_version, installed):
+    monkeypatch.setattr(lerobot_versions, "version", lambda _: lerobot_version)
+    assert sparse_video_decoding.install() is installed
+    assert sparse_video_decoding.is_installed() is installed
+
+
+def test_stock_decoder_kept_on_request(stock_decoder_first, monkeypatch):
+    monkeypatch.setenv(sparse_video_decoding.STOCK_DECODER_ENV, "1")
+    assert not sparse_video_decoding.install()
+    assert not sparse_video_decoding.is_installed()
+
+
+def test_another_replacement_decoder_is_kept(stock_decoder_first, monkeypatch):
+    def other_decoder(*args, **kwargs):
+        raise AssertionError("not called")
+
+    monkeypatch.setattr(dataset_reader, "decode_video_frames", other_decoder)
+    assert not sparse_video_decoding.install()
+    assert dataset_reader.decode_video_frames is other_decoder
+
+
+def test_spawned_worker_decodes_sparsely(two_embodiment_dataset):
+    """A DataLoader worker started with spawn imports this package by unpickling the column-view reader."""
+    assert fast_delta_query.is_installed() and sparse_video_decoding.is_installed()
+    dataset = LeRobotDataset("local/xarm7_g1", root=two_embodiment_dataset)
+    script = (
+        "import pickle, sys\n"
+        "assert 'lerobot_egox' not in sys.modules\n"
+        "dataset = pickle.load(sys.stdin.buffer)\n"
+        "from lerobot.datasets import dataset_reader\n"
+        "print(dataset_reader.decode_video_frames.__module__, dataset_reader.decode_video_frames.__name__)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], input=pickle.dumps(dataset), capture_output=True, timeout=300, check=False
+    )
+    assert result.returncode == 0, result.stderr.decode()[-3000:]
+    assert result.stdout.decode().split() == ["lerobot_egox.sparse_video_decoding", "decode_video_frames_sparse"]
