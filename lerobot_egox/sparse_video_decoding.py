@@ -11,7 +11,8 @@ continues the current run when it is no farther ahead than the run's own seek ha
 about as much), else it starts a new run. Every run decodes each frame from its seek on, so every timestamp's two
 neighbouring frames (the last before it and the first at or after it, the only candidates for the closest frame)
 are decoded however the runs fall, and LeRobot's own selection over the decoded frames (L1 distance, first of
-equals, the same tolerance error) picks the same frames. Only the picked frames are converted to RGB.
+equals, the same tolerance error) picks the same frames. Only the picked frames are converted to RGB, and the decoder
+runs on one thread (``DECODER_THREADS``), where pyav's default starts one per core.
 
 ``install()`` (called when ``lerobot_egox`` is imported) makes LeRobot's dataset reader
 (``lerobot.datasets.dataset_reader``, which ``LeRobotDataset[i]`` uses) call :func:`decode_video_frames_sparse`,
@@ -22,7 +23,8 @@ started with ``spawn`` gets it where it imports ``lerobot_egox``: with the colum
 (``fast_delta_query``), whose class it unpickles.
 
 The upstream fix is the same change inside ``decode_video_frames_pyav``: keep the decoded ``av.VideoFrame`` objects
-and convert only the selected ones, and seek again for a timestamp that lies farther ahead than a seek costs.
+and convert only the selected ones, seek again for a timestamp that lies farther ahead than a seek costs, and let
+the caller choose the decoder's thread count (one in DataLoader workers).
 """
 
 from __future__ import annotations
@@ -45,6 +47,11 @@ STOCK_DECODER_ENV = "LEROBOT_EGOX_STOCK_VIDEO_DECODER"
 """Environment variable; ``1`` keeps LeRobot's own video decoding."""
 
 PYAV_BACKEND = "pyav"
+# Decoder threads per video. LeRobot leaves pyav's default (0: one per core); for dataset items, small frames decoded a
+# few at a time in every DataLoader worker, the threads cost more than they give: on 2 cores three 96x96 AV1 frames
+# took 0.8 to 1.3 ms per item on one thread against 1.9 to 2.7 ms by default (idle), and 1.3 to 2.1 ms against 8.4
+# to 9.1 ms while training ran on the cores. Workers decode in parallel with each other instead.
+DECODER_THREADS = 1
 
 
 def decode_video_frames_pyav_sparse(
@@ -57,6 +64,7 @@ def decode_video_frames_pyav_sparse(
     loaded_frames: list[av.VideoFrame] = []
     with av.open(video_path) as container:
         stream = container.streams.video[0]
+        stream.codec_context.thread_count = DECODER_THREADS
         decoded = None  # the frames of the current run, from its seek on
         landed_ts = run_end_ts = 0.0  # where the current run's seek landed, and its last decoded frame
         for query in sorted(set(timestamps)):

@@ -164,3 +164,16 @@ def test_spawned_worker_decodes_sparsely(two_embodiment_dataset):
     )
     assert result.returncode == 0, result.stderr.decode()[-3000:]
     assert result.stdout.decode().split() == ["lerobot_egox.sparse_video_decoding", "decode_video_frames_sparse"]
+
+
+def test_decoder_runs_on_one_thread(video: Path, monkeypatch):
+    streams, av_open = [], av.open
+
+    def open_and_record(path):
+        container = av_open(path)
+        streams.append(container.streams.video[0])
+        return container
+
+    monkeypatch.setattr(sparse_video_decoding.av, "open", open_and_record)
+    decode_video_frames_pyav_sparse(video, [0.0, 5 / FPS], TOLERANCE_S)
+    assert [stream.codec_context.thread_count for stream in streams] == [sparse_video_decoding.DECODER_THREADS] == [1]
