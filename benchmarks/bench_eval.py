@@ -6,8 +6,9 @@
 Each policy is made by one ``lerobot-train`` step on a generated EgoX dataset (its weights do not matter for speed),
 then run by ``lerobot-eval`` for ``--episodes`` episodes of ``--episode-length`` steps. env steps/s is episodes x
 episode length over lerobot-eval's own ``eval_s`` (its rollout loop: env steps with rendering, policy inference,
-video frames and their encoding, closing the envs); the whole ``lerobot-eval`` wall time, start-up included, is
-printed next to it. ``--episodes`` must be a multiple of every batch size (lerobot-eval runs whole batches). An
+video frames and their encoding, closing the envs); the whole ``lerobot-eval`` wall time, start-up included, and
+its peak memory (PSS summed over lerobot-eval and its env processes, ``process_memory.py``) are printed next to it.
+``--episodes`` must be a multiple of every batch size (lerobot-eval runs whole batches). An
 untrained policy never ends an episode early; the script checks that no episode succeeded, since a success would
 end it.
 """
@@ -17,9 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import tempfile
 import time
 from pathlib import Path
+
+from process_memory import PeakMemory
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -41,7 +45,7 @@ def make_checkpoint(policy: str, dataset: Path, out: Path, log: Path) -> Path:
 
 def time_eval(checkpoint: Path, args: argparse.Namespace, batch_size: int, out: Path, log: Path) -> dict:
     """lerobot-eval of ``checkpoint``: env steps/s over its rollout loop and the wall time of the whole command."""
-    from lerobot_egox.commands import lerobot_eval_command, run_command
+    from lerobot_egox.commands import lerobot_eval_command
     from lerobot_egox.experiment.plans import EVAL_SEED
 
     command = lerobot_eval_command(
@@ -55,15 +59,26 @@ def time_eval(checkpoint: Path, args: argparse.Namespace, batch_size: int, out: 
         episode_length=args.episode_length,
         seed=EVAL_SEED,
     )
-    env = {"OMP_NUM_THREADS": str(args.torch_threads)} if args.torch_threads else None
+    env = os.environ | ({"OMP_NUM_THREADS": str(args.torch_threads)} if args.torch_threads else {})
     start = time.perf_counter()
-    run_command(command, log=log, env=env)
+    with log.open("a") as stream:
+        process = subprocess.Popen(command, env=env, stdout=stream, stderr=subprocess.STDOUT)
+        memory = PeakMemory(process.pid)
+        status = process.wait()
+    peak_mb = memory.stop()
     wall_s = time.perf_counter() - start
+    if status != 0:
+        raise SystemExit(f"lerobot-eval exited with status {status}; its output is in {log}")
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     if overall["pc_success"]:
         raise SystemExit(f"an episode succeeded and ended early, so the step count is unknown (see {log})")
     env_steps = args.episodes * args.episode_length
-    return {"env_steps_per_s": env_steps / overall["eval_s"], "eval_s": overall["eval_s"], "wall_s": wall_s}
+    return {
+        "env_steps_per_s": env_steps / overall["eval_s"],
+        "eval_s": overall["eval_s"],
+        "wall_s": wall_s,
+        "peak_pss_mb": peak_mb,
+    }
 
 
 def main() -> None:
@@ -97,7 +112,10 @@ def main() -> None:
             image_size=(args.image_size, args.image_size),
             repo_id=REPO_ID,
         )
-        print(f"{'policy':9s} {'batch':>5s} {'env steps/s':>11s} {'eval_s':>7s} {'wall s':>7s}", flush=True)
+        print(
+            f"{'policy':9s} {'batch':>5s} {'env steps/s':>11s} {'eval_s':>7s} {'wall s':>7s} {'peak MB':>8s}",
+            flush=True,
+        )
         for policy in args.policies.split(","):
             checkpoint = make_checkpoint(policy, dataset, work / f"train_{policy}", work / f"train_{policy}.log")
             for batch_size in batch_sizes:
@@ -107,7 +125,7 @@ def main() -> None:
                 results.append(row)
                 print(
                     f"{policy:9s} {batch_size:5d} {row['env_steps_per_s']:11.1f} {row['eval_s']:7.1f} "
-                    f"{row['wall_s']:7.1f}",
+                    f"{row['wall_s']:7.1f} {row['peak_pss_mb']:8.0f}",
                     flush=True,
                 )
     if args.json:

@@ -27,17 +27,15 @@ import re
 import statistics
 import subprocess
 import tempfile
-import threading
 import time
 from pathlib import Path
 
-import psutil
+from process_memory import PeakMemory
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 REPO_ID = "local/bench_train"
-MEMORY_POLL_S = 0.5
 LOG_WINDOW = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
 # Steps per log window, so that every window lasts a few seconds: MXT+ and MXT take about 0.1 s per step at batch 32
 # on 2 cores, ACT cut down 1 s, ACT at its defaults 4 s.
@@ -56,37 +54,6 @@ def policy_args(policy: str) -> tuple[str, ...]:
     if policy in CPU_POLICY_ARGS:
         return CPU_POLICY_ARGS[policy]
     raise SystemExit(f"unknown policy {policy!r}: mxt_plus, mxt, act_cpu or act")
-
-
-class PeakMemory:
-    """The largest PSS summed over a process and its descendants, sampled in a thread while the process runs."""
-
-    def __init__(self, pid: int) -> None:
-        self.peak_bytes = 0
-        self._root = psutil.Process(pid)
-        self._done = threading.Event()
-        self._thread = threading.Thread(target=self._poll, daemon=True)
-        self._thread.start()
-
-    def _poll(self) -> None:
-        while not self._done.wait(MEMORY_POLL_S):
-            total = 0
-            try:
-                processes = [self._root, *self._root.children(recursive=True)]
-            except psutil.NoSuchProcess:
-                return
-            for process in processes:
-                try:
-                    total += process.memory_full_info().pss
-                except (psutil.NoSuchProcess, psutil.AccessDenied):
-                    continue
-            self.peak_bytes = max(self.peak_bytes, total)
-
-    def stop(self) -> float:
-        """Stop sampling; the peak in MB."""
-        self._done.set()
-        self._thread.join()
-        return self.peak_bytes / 2**20
 
 
 def run_lerobot_train(
