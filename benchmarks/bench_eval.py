@@ -77,7 +77,7 @@ def time_eval(checkpoint: Path, args: argparse.Namespace, batch_size: int, out: 
         "env_steps_per_s": env_steps / overall["eval_s"],
         "eval_s": overall["eval_s"],
         "wall_s": wall_s,
-        "peak_pss_mb": peak_mb,
+        "peak_pss_mib": peak_mb,
     }
 
 
@@ -113,7 +113,7 @@ def main() -> None:
             repo_id=REPO_ID,
         )
         print(
-            f"{'policy':9s} {'batch':>5s} {'env steps/s':>11s} {'eval_s':>7s} {'wall s':>7s} {'peak MB':>8s}",
+            f"{'policy':9s} {'batch':>5s} {'env steps/s':>11s} {'eval_s':>7s} {'wall s':>7s} {'peak MiB':>8s}",
             flush=True,
         )
         for policy in args.policies.split(","):
@@ -125,7 +125,7 @@ def main() -> None:
                 results.append(row)
                 print(
                     f"{policy:9s} {batch_size:5d} {row['env_steps_per_s']:11.1f} {row['eval_s']:7.1f} "
-                    f"{row['wall_s']:7.1f} {row['peak_pss_mb']:8.0f}",
+                    f"{row['wall_s']:7.1f} {row['peak_pss_mib']:8.0f}",
                     flush=True,
                 )
     if args.json:

@@ -5,10 +5,11 @@ MXT+, MXT, stock ACT cut down for CPU (dim 256, feedforward 1024, chunk 30) and 
 96x96 video) at the same batch size, in interleaved rounds, for every DataLoader worker count and torch thread count
 asked for. A run's samples/s is LeRobot's own ``smp/s`` formula, batch / (``updt_s`` + ``data_s``), from the log
 windows after the first (start-up), recomputed from the logged times because ``smp/s`` is printed rounded to an
-integer. Peak memory is the largest proportional set size (PSS: shared pages split between the processes) summed
+integer. Peak memory (MiB) is the largest proportional set size (PSS: shared pages split between the processes) summed
 over the run's process tree (lerobot-train and its DataLoader workers), sampled every 0.5 s. ``--decoders
 sparse,stock`` also runs every setting with LeRobot's own video decoding (``LEROBOT_EGOX_STOCK_VIDEO_DECODER=1``)
-next to the sparse decoding that importing ``lerobot_egox`` installs.
+next to the sparse decoding that importing ``lerobot_egox`` installs, both with LeRobot's pyav backend
+(``--dataset.video_backend=pyav``); otherwise LeRobot's default backend decodes, which the report names.
 
     .venv/bin/python benchmarks/bench_train.py                                  # 2 workers, 1 and 2 threads
     .venv/bin/python benchmarks/bench_train.py --workers 4 --threads 0          # LeRobot's defaults
@@ -41,6 +42,7 @@ LOG_WINDOW = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
 # on 2 cores, ACT cut down 1 s, ACT at its defaults 4 s.
 LOG_FREQ = {"mxt_plus": 20, "mxt": 20, "act_cpu": 5, "act": 3}
 DECODERS = ("sparse", "stock")
+PYAV_BACKEND = "pyav"
 
 
 def policy_args(policy: str) -> tuple[str, ...]:
@@ -74,6 +76,8 @@ def run_lerobot_train(
         log_freq=log_freq,
     )
     command.append("--save_checkpoint=false")
+    if len(args.decoders) > 1:
+        command.append(f"--dataset.video_backend={PYAV_BACKEND}")  # the decoders compared are pyav's
     from lerobot_egox.sparse_video_decoding import STOCK_DECODER_ENV
 
     env = dict(os.environ)
@@ -103,9 +107,18 @@ def run_lerobot_train(
         "samples_per_s": statistics.mean(args.batch_size / (update + data) for update, data in steady),
         "update_s": statistics.mean(update for update, _ in steady),
         "data_s": statistics.mean(data for _, data in steady),
-        "peak_pss_mb": peak_mb,
+        "peak_pss_mib": peak_mb,
         "wall_s": wall_s,
     }
+
+
+def default_video_backend() -> str:
+    """The decoder LeRobot picks for datasets here (torchcodec where it loads, else pyav)."""
+    from lerobot.utils.import_utils import get_safe_default_video_backend
+
+    import lerobot_egox  # noqa: F401  (marks a torchcodec that cannot load as absent, as lerobot-train's import does)
+
+    return get_safe_default_video_backend()
 
 
 def write_dataset(root: Path, args: argparse.Namespace) -> None:
@@ -129,13 +142,14 @@ def bench(root: Path, args: argparse.Namespace) -> list[dict]:
     runs: dict[tuple[str, int, int, str], list[dict]] = {setting: [] for setting in settings}
     with tempfile.TemporaryDirectory() as tmp:
         for round_index in range(args.rounds):
-            for policy, workers, threads, decoder in settings:
+            # odd rounds run the settings in reverse, so that no setting always runs right after another
+            for policy, workers, threads, decoder in settings[:: -1 if round_index % 2 else 1]:
                 out = Path(tmp) / f"{policy}-w{workers}-t{threads}-{decoder}-{round_index}"
                 run = run_lerobot_train(policy, root, out, workers, threads, decoder, args)
                 runs[policy, workers, threads, decoder].append(run)
                 print(
                     f"  round {round_index} {policy} workers={workers} threads={threads or 'default'} {decoder}: "
-                    f"{run['samples_per_s']:.1f} samples/s, peak {run['peak_pss_mb']:.0f} MB",
+                    f"{run['samples_per_s']:.1f} samples/s, peak {run['peak_pss_mib']:.0f} MiB",
                     flush=True,
                 )
     rows = []
@@ -149,15 +163,18 @@ def bench(root: Path, args: argparse.Namespace) -> list[dict]:
 
 
 def report(rows: list[dict], args: argparse.Namespace) -> None:
-    print(f"\nlerobot-train, batch {args.batch_size}, samples/s (median of {args.rounds} rounds) and peak PSS:")
+    print(
+        f"\nlerobot-train, batch {args.batch_size}, video backend {args.video_backend}, samples/s (median of "
+        f"{args.rounds} rounds) and peak PSS:"
+    )
     print(
         f"  {'policy':9} {'workers':>7} {'threads':>7} {'decoder':>7} {'samples/s':>9} {'updt_s':>7} {'data_s':>7} "
-        f"{'peak MB':>8}"
+        f"{'peak MiB':>8}"
     )
     for row in rows:
         print(
             f"  {row['policy']:9} {row['workers']:7d} {row['threads'] or 'default':>7} {row['decoder']:>7} "
-            f"{row['samples_per_s']:9.1f} {row['update_s']:7.3f} {row['data_s']:7.3f} {row['peak_pss_mb']:8.0f}"
+            f"{row['samples_per_s']:9.1f} {row['update_s']:7.3f} {row['data_s']:7.3f} {row['peak_pss_mib']:8.0f}"
         )
     if len(args.decoders) > 1:
         print("\nSparse over stock video decoding (samples/s ratio):")
@@ -215,6 +232,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--decoders takes {', '.join(DECODERS)}, got {args.decoders}")
     for policy in args.policies:
         policy_args(policy)
+    args.video_backend = PYAV_BACKEND if len(args.decoders) > 1 else default_video_backend()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"
         write_dataset(root, args)

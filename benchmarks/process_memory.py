@@ -1,14 +1,25 @@
 """Peak memory of a benchmarked command: the largest proportional set size (PSS, shared pages split between the
 processes that map them) summed over the process and its descendants (DataLoader workers, async envs), sampled in a
-thread while it runs. Shared by the benchmark scripts of this folder."""
+thread while it runs from each process's ``/proc/<pid>/smaps_rollup`` (Linux). Shared by the benchmark scripts of
+this folder."""
 
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import psutil
 
 MEMORY_POLL_S = 0.5
+KIB = 1024
+
+
+def pss_bytes(pid: int) -> int:
+    """The proportional set size of process ``pid`` from ``/proc/<pid>/smaps_rollup``."""
+    for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+        if line.startswith("Pss:"):
+            return int(line.split()[1]) * KIB
+    raise RuntimeError(f"/proc/{pid}/smaps_rollup has no Pss line")
 
 
 class PeakMemory:
@@ -30,13 +41,13 @@ class PeakMemory:
                 return
             for process in processes:
                 try:
-                    total += process.memory_full_info().pss
-                except (psutil.NoSuchProcess, psutil.AccessDenied):
-                    continue
+                    total += pss_bytes(process.pid)
+                except (FileNotFoundError, ProcessLookupError, PermissionError):
+                    continue  # the process ended between listing and reading
             self.peak_bytes = max(self.peak_bytes, total)
 
     def stop(self) -> float:
-        """Stop sampling; the peak in MB."""
+        """Stop sampling; the peak in MiB."""
         self._done.set()
         self._thread.join()
-        return self.peak_bytes / 2**20
+        return self.peak_bytes / KIB**2

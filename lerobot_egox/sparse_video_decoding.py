@@ -11,8 +11,10 @@ continues the current run when it is no farther ahead than the run's own seek ha
 about as much), else it starts a new run. Every run decodes each frame from its seek on, so every timestamp's two
 neighbouring frames (the last before it and the first at or after it, the only candidates for the closest frame)
 are decoded however the runs fall, and LeRobot's own selection over the decoded frames (L1 distance, first of
-equals, the same tolerance error) picks the same frames. Only the picked frames are converted to RGB, and the decoder
-runs on one thread (``DECODER_THREADS``), where pyav's default starts one per core.
+equals, the same error type on a tolerance violation) picks the same frames. Only the picked frames are converted to
+RGB, and the decoder runs on one thread (``DECODER_THREADS``; decoding is deterministic, so the pixels are the same).
+A later seek that lands past its timestamp (an open-GOP keyframe, as x265 writes them, whose leading frames a decoder
+drops after a seek) would miss the frame before it; the call is then decoded by LeRobot's function instead.
 
 ``install()`` (called when ``lerobot_egox`` is imported) makes LeRobot's dataset reader
 (``lerobot.datasets.dataset_reader``, which ``LeRobotDataset[i]`` uses) call :func:`decode_video_frames_sparse`,
@@ -37,7 +39,7 @@ from pathlib import Path
 import av
 import torch
 from lerobot.datasets import dataset_reader
-from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames
+from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames, decode_video_frames_pyav
 
 from lerobot_egox.lerobot_versions import lerobot_version_is_verified
 
@@ -47,8 +49,9 @@ STOCK_DECODER_ENV = "LEROBOT_EGOX_STOCK_VIDEO_DECODER"
 """Environment variable; ``1`` keeps LeRobot's own video decoding."""
 
 PYAV_BACKEND = "pyav"
-# Decoder threads per video. LeRobot leaves pyav's default (0: one per core); for dataset items, small frames decoded a
-# few at a time in every DataLoader worker, the threads cost more than they give: on 2 cores three 96x96 AV1 frames
+# Decoder threads per video. LeRobot leaves the codec's default (for AV1's dav1d 0: one per core; FFmpeg's H.264 and
+# HEVC decoders thread by slices); for dataset items, small frames decoded a few at a time in every DataLoader worker,
+# the threads cost more than they give: on 2 cores three 96x96 AV1 frames
 # took 0.8 to 1.3 ms per item on one thread against 1.9 to 2.7 ms by default (idle), and 1.3 to 2.1 ms against 8.4
 # to 9.1 ms while training ran on the cores. Workers decode in parallel with each other instead.
 DECODER_THREADS = 1
@@ -70,14 +73,22 @@ def decode_video_frames_pyav_sparse(
         for query in sorted(set(timestamps)):
             if decoded is not None and run_end_ts >= query:
                 continue  # the run has decoded past it, and everything before since its seek
-            if decoded is None or query - run_end_ts > run_end_ts - landed_ts:
+            first_run = decoded is None
+            if first_run or query - run_end_ts > run_end_ts - landed_ts:
                 container.seek(round(query / stream.time_base) - 1, backward=True, any_frame=False, stream=stream)
                 decoded, landed_ts = container.decode(stream), None
             for frame in decoded:
                 if frame.pts is None:
                     continue
                 current_ts = float(frame.pts * stream.time_base)
-                landed_ts = current_ts if landed_ts is None else landed_ts
+                if landed_ts is None:
+                    if current_ts >= query and not first_run:
+                        # A seek landed past its target (an open-GOP keyframe, whose leading frames the decoder
+                        # drops after a seek), so the frame before ``query`` is missing: decode as LeRobot does.
+                        return decode_video_frames_pyav(
+                            video_path, list(timestamps), tolerance_s, return_uint8=return_uint8
+                        )
+                    landed_ts = current_ts
                 run_end_ts = current_ts
                 if not loaded_ts or current_ts > loaded_ts[-1]:
                     loaded_ts.append(current_ts)

@@ -42,13 +42,15 @@ def stock_decoder_first():
 
 
 @pytest.fixture(
-    scope="module", params=[("libsvtav1", 2), ("libsvtav1", 12), ("h264", 7)], ids=lambda p: f"{p[0]}-g{p[1]}"
+    scope="module",
+    params=[("libsvtav1", 2), ("libsvtav1", 12), ("h264", 7), ("hevc", 10)],
+    ids=lambda p: f"{p[0]}-g{p[1]}",
 )
 def video(request, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A video written by LeRobot's encoder, each frame different (its grey level and a white square's place), with
-    keyframes every
-    ``g`` frames: LeRobot's default (AV1, 2), a longer AV1 GOP, and H.264 (with B-frames: decode order is not
-    presentation order)."""
+    keyframes every ``g`` frames: LeRobot's default (AV1, 2), a longer AV1 GOP, H.264 (with B-frames: decode order is
+    not presentation order) and HEVC (x265's open GOPs: after a seek the decoder drops the frames that precede a
+    keyframe on screen but follow it in the file)."""
     vcodec, gop = request.param
     folder = tmp_path_factory.mktemp(f"frames_{vcodec}_{gop}")
     for index in range(FRAMES):
@@ -64,26 +66,46 @@ def video(request, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _query_sets() -> list[list[float]]:
-    """MXT+'s offsets [0, 5, 10] and ACT's single frame from random starts, both ends of the video, the clamped
-    repeats LeRobot queries next to an episode's end, unsorted queries, queries between frames (within tolerance),
-    and runs that cross several keyframes."""
+def _query_sets() -> list[tuple[list[float], float]]:
+    """(timestamps, tolerance): MXT+'s offsets [0, 5, 10] and ACT's single frame from random starts, both ends of the
+    video, the clamped repeats LeRobot queries next to an episode's end, unsorted queries, queries between frames
+    (within LeRobot's tolerance, and beyond it with a tolerance of half a second, where a missing neighbour would
+    give another frame instead of an error), before the first frame and past the last, and runs that cross several
+    keyframes."""
     rng = random.Random(0)
     last = (FRAMES - 1) / FPS
     sets = [[(start + offset) / FPS for offset in (0, 5, 10)] for start in rng.sample(range(FRAMES - 10), 12)]
     sets += [[start / FPS] for start in rng.sample(range(FRAMES), 6)]
     sets += [[0.0], [last], [0.0, last], [last, last, last], [50 / FPS, last, last], [40 / FPS, 3 / FPS, 20 / FPS]]
     sets += [[(7 + 0.4e-4 * FPS) / FPS], [offset / FPS for offset in range(20, 50, 3)]]
-    return sets
+    query_sets = [(timestamps, TOLERANCE_S) for timestamps in sets]
+    between = [[(start + offset + 0.3) / FPS for offset in (0, 5, 10)] for start in rng.sample(range(FRAMES - 11), 12)]
+    query_sets += [
+        (timestamps, 0.5) for timestamps in [*between, [-0.2, 4 / FPS], [last + 0.2], [30.4 / FPS, last + 0.3]]
+    ]
+    return query_sets
+
+
+def _outcome(decode, video: Path, timestamps: list[float], tolerance_s: float, return_uint8: bool):
+    """The decoded tensor, or the type of the error raised."""
+    try:
+        return decode(video, timestamps, tolerance_s, return_uint8=return_uint8)
+    except FrameTimestampError as error:
+        return type(error)
 
 
 @pytest.mark.parametrize("return_uint8", [True, False])
 def test_frames_identical_to_lerobot_pyav(video: Path, return_uint8: bool):
-    for timestamps in _query_sets():
-        expected = decode_video_frames_pyav(video, timestamps, TOLERANCE_S, return_uint8=return_uint8)
-        actual = decode_video_frames_pyav_sparse(video, timestamps, TOLERANCE_S, return_uint8=return_uint8)
-        assert actual.dtype == expected.dtype, timestamps
-        assert torch.equal(actual, expected), timestamps
+    """The same frames, or the same error where LeRobot's own decoder raises (its first seek can land past an open-GOP
+    keyframe's leading frames too)."""
+    for timestamps, tolerance_s in _query_sets():
+        expected = _outcome(decode_video_frames_pyav, video, timestamps, tolerance_s, return_uint8)
+        actual = _outcome(decode_video_frames_pyav_sparse, video, timestamps, tolerance_s, return_uint8)
+        if isinstance(expected, type):
+            assert actual is expected, timestamps
+        else:
+            assert isinstance(actual, torch.Tensor) and actual.dtype == expected.dtype, timestamps
+            assert torch.equal(actual, expected), timestamps
     # the frames differ from each other, so a wrong pick would show
     frames = decode_video_frames_pyav_sparse(video, [i / FPS for i in range(FRAMES)], TOLERANCE_S, return_uint8=True)
     assert all(not torch.equal(frames[i], frames[i + 1]) for i in range(FRAMES - 1))
