@@ -128,10 +128,11 @@ def random_shift(images: Tensor, pixels: int) -> Tensor:
     b, _, h, w = images.shape
     padded = F.pad(images, (pixels, pixels, pixels, pixels), mode="replicate")
     shift = torch.randint(0, 2 * pixels + 1, (b, 2), device=images.device)
-    rows = (torch.arange(h, device=images.device) + shift[:, :1]).view(b, h, 1)
-    cols = (torch.arange(w, device=images.device) + shift[:, 1:]).view(b, 1, w)
-    batch = torch.arange(b, device=images.device).view(b, 1, 1)
-    return padded.permute(0, 2, 3, 1)[batch, rows, cols].permute(0, 3, 1, 2)
+    # every crop of the padded image, as a view (B, C, 2 * pixels + 1, 2 * pixels + 1, H, W); indexing it copies
+    # each sample's crop into a contiguous (B, C, H, W) tensor, the layout the CPU convolution and GroupNorm after it
+    # are fastest on
+    crops = padded.unfold(2, h, 1).unfold(3, w, 1)
+    return crops[torch.arange(b, device=images.device), :, shift[:, 0], shift[:, 1]]
 
 
 def sinusoidal_2d(height: int, width: int, dim: int) -> Tensor:

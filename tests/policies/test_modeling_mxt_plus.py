@@ -338,6 +338,9 @@ def test_random_shift_crops_each_image_at_its_own_integer_offset():
         offsets.add(matches[0])
     assert len(offsets) > 20, "offsets are drawn per sample"
     assert torch.equal(random_shift(images, 0), images)
+    # channel-first and contiguous, as the images came: a channels-last result would send the first convolution
+    # and its GroupNorm down their slow CPU paths
+    assert shifted.is_contiguous()
 
 
 def test_images_are_shifted_in_training_only(two_embodiment_dataset):
