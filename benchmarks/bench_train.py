@@ -42,7 +42,6 @@ LOG_WINDOW = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
 # on 2 cores, ACT cut down 1 s, ACT at its defaults 4 s.
 LOG_FREQ = {"mxt_plus": 20, "mxt": 20, "act_cpu": 5, "act": 3}
 DECODERS = ("sparse", "stock")
-PYAV_BACKEND = "pyav"
 
 
 def policy_args(policy: str) -> tuple[str, ...]:
@@ -76,10 +75,10 @@ def run_lerobot_train(
         log_freq=log_freq,
     )
     command.append("--save_checkpoint=false")
+    from lerobot_egox.sparse_video_decoding import PYAV_BACKEND, STOCK_DECODER_ENV
+
     if len(args.decoders) > 1:
         command.append(f"--dataset.video_backend={PYAV_BACKEND}")  # the decoders compared are pyav's
-    from lerobot_egox.sparse_video_decoding import STOCK_DECODER_ENV
-
     env = dict(os.environ)
     env.pop(STOCK_DECODER_ENV, None)
     if decoder == "stock":
@@ -232,6 +231,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--decoders takes {', '.join(DECODERS)}, got {args.decoders}")
     for policy in args.policies:
         policy_args(policy)
+    from lerobot_egox.sparse_video_decoding import PYAV_BACKEND
+
     args.video_backend = PYAV_BACKEND if len(args.decoders) > 1 else default_video_backend()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"
