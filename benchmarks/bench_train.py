@@ -96,18 +96,20 @@ def run_lerobot_train(
     wall_s = time.perf_counter() - start
     if process.returncode != 0:
         raise RuntimeError(f"lerobot-train {policy} (workers {workers}, threads {threads}) failed:\n{log[-3000:]}")
-    windows = [(float(update), float(data)) for update, data in LOG_WINDOW.findall(log)]
-    if len(windows) != args.windows + 1:
-        raise RuntimeError(
-            f"lerobot-train {policy} logged {len(windows)} windows, not {args.windows + 1}:\n{log[-2000:]}"
-        )
-    steady = windows[1:]
+    return {**steady_throughput(log, args.batch_size, args.windows, policy), "peak_pss_mib": peak_mb, "wall_s": wall_s}
+
+
+def steady_throughput(log: str, batch_size: int, windows: int, policy: str) -> dict[str, float]:
+    """samples/s (LeRobot's batch / (``updt_s`` + ``data_s``)), ``updt_s`` and ``data_s`` averaged over the log windows
+    of a lerobot-train ``log`` after the first (start-up); ``windows + 1`` windows must have been logged."""
+    logged = [(float(update), float(data)) for update, data in LOG_WINDOW.findall(log)]
+    if len(logged) != windows + 1:
+        raise RuntimeError(f"lerobot-train {policy} logged {len(logged)} windows, not {windows + 1}:\n{log[-2000:]}")
+    steady = logged[1:]
     return {
-        "samples_per_s": statistics.mean(args.batch_size / (update + data) for update, data in steady),
+        "samples_per_s": statistics.mean(batch_size / (update + data) for update, data in steady),
         "update_s": statistics.mean(update for update, _ in steady),
         "data_s": statistics.mean(data for _, data in steady),
-        "peak_pss_mib": peak_mb,
-        "wall_s": wall_s,
     }
 
 
