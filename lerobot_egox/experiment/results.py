@@ -16,8 +16,8 @@ from pathlib import Path
 from scipy import stats
 
 from lerobot_egox.experiment.plans import EVAL_SEED, METHODS
-from lerobot_egox.experiment.runner import DONE, stage_status
-from lerobot_egox.experiment.stages import Stage
+from lerobot_egox.experiment.runner import stage_record
+from lerobot_egox.experiment.stages import CHECKPOINT, Stage
 
 CONFIDENCE = 0.95
 VIDEOS_DIR = "videos"
@@ -83,10 +83,45 @@ def eval_summary(eval_info: Path, seed: int = EVAL_SEED) -> tuple[dict, list[str
     return summary, videos
 
 
+def upstream_codes(stage: Stage, stages: dict[str, Stage], root: Path) -> list[dict | None]:
+    """The distinct code fingerprints recorded by ``stage`` and every stage it depends on (``None``: not recorded)."""
+    codes: list[dict | None] = []
+    pending, seen = [stage.name], set()
+    while pending:
+        name = pending.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        record = stage_record(stages[name], root) or {}
+        if record.get("code") not in codes:
+            codes.append(record.get("code"))
+        pending += stages[name].inputs
+    return codes
+
+
+def evaluated_checkpoint(policy: Stage, root: Path) -> tuple[str, int]:
+    """The checkpoint folder that ``checkpoints/last`` of a done train stage points to (relative to ``root``) and
+    the training step LeRobot recorded in it."""
+    last = (root / policy.output / CHECKPOINT).parent
+    step_file = last / "training_state" / "training_step.json"
+    if not step_file.is_file():
+        raise ValueError(f"{step_file}: missing, so the evaluated checkpoint's step is unknown; re-run {policy.name}")
+    step = int(json.loads(step_file.read_text())["step"])
+    return (last.resolve().relative_to(root.resolve()) / CHECKPOINT.name).as_posix(), step
+
+
 def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
-    """The results row of a done eval stage; its rollout video is copied to ``<root>/videos``."""
+    """The results row of a done eval stage; its rollout video is copied to ``<root>/videos``. An evaluation that
+    finished before its training did (a training run again after it) is refused."""
     summary, videos = eval_summary(root / stage.output / "eval_info.json")
     policy = stages[stage.inputs[0]]
+    trained, evaluated = stage_record(policy, root), stage_record(stage, root)
+    if trained is None or trained["finished"] > evaluated["finished"]:
+        raise ValueError(
+            f"{stage.name} ({stage.directory}) evaluated {policy.name} before that training was done; "
+            f"delete {stage.directory} and run again to evaluate the finished training"
+        )
+    checkpoint, step = evaluated_checkpoint(policy, root)
     info = stage.info
     row = {
         "embodiment": info["embodiment"],
@@ -94,8 +129,9 @@ def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
         "variant": info["variant"],
         "method": info["method"],
         **summary,
-        "checkpoint": policy.checkpoint,
-        "training_steps": policy.info["steps"],
+        "checkpoint": checkpoint,
+        "training_steps": step,
+        "code": upstream_codes(stage, stages, root),
         "video": None,
     }
     if videos:
@@ -114,7 +150,7 @@ def collect_rows(stages: Sequence[Stage], root: Path) -> list[dict]:
     return [
         result_row(stage, by_name, root)
         for stage in stages
-        if stage.kind == "eval" and stage_status(stage, root) == DONE
+        if stage.kind == "eval" and stage_record(stage, root) is not None
     ]
 
 

@@ -1,33 +1,67 @@
 """Running stages in a run folder: skip the done ones, resume interrupted trainings, show progress with an ETA.
 
 A stage is done when ``<stage folder>/stage.json`` holds its key; that record is written only after the command
-succeeded. A train stage with a checkpoint continues with LeRobot's ``--resume=true``; any other unfinished stage
-starts again from an empty folder (``egox-merge`` and ``lerobot-eval`` refuse an existing output).
+succeeded, with the fingerprint of the code that ran it. A train stage with a checkpoint continues with LeRobot's
+``--resume=true``; any other unfinished stage starts again from an empty folder (``egox-merge`` and ``lerobot-eval``
+refuse an existing output). A stage runs only once its inputs are done, and one process at a time runs the stages of
+a folder (``run_folder_lock``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
 from tqdm import tqdm
 
 from lerobot_egox.commands import CommandError, lerobot_resume_command, run_command
+from lerobot_egox.experiment.provenance import code_fingerprint, describe_fingerprint
 from lerobot_egox.experiment.stages import CHECKPOINT, Stage
 
 RECORD_NAME = "stage.json"
 LOG_NAME = "log.txt"
+LOCK_NAME = ".egox-experiment.lock"
 DONE, RESUMABLE, PENDING = "done", "resumable", "pending"
+
+
+class RunFolderBusy(RuntimeError):
+    """Another process is running the stages of the same run folder."""
+
+
+@contextlib.contextmanager
+def run_folder_lock(root: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``root`` while its stages run: a second process would take a running training
+    for an interrupted one, or empty the folder of a stage that is still running."""
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / LOCK_NAME, "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunFolderBusy(f"another egox-experiment is running in {root}; wait for it to end") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def stage_record(stage: Stage, root: Path) -> dict | None:
+    """The ``stage.json`` of a done stage, ``None`` when it is not done."""
+    record = root / stage.directory / RECORD_NAME
+    if not record.is_file():
+        return None
+    value = json.loads(record.read_text())
+    return value if value.get("key") == stage.key else None
 
 
 def stage_status(stage: Stage, root: Path) -> str:
     """``done`` (recorded with this key), ``resumable`` (a train stage with a checkpoint) or ``pending``."""
-    record = root / stage.directory / RECORD_NAME
-    if record.is_file() and json.loads(record.read_text()).get("key") == stage.key:
+    if stage_record(stage, root) is not None:
         return DONE
     if stage.kind == "train" and (root / stage.output / CHECKPOINT / "train_config.json").is_file():
         return RESUMABLE
@@ -85,6 +119,7 @@ def run_stage(stage: Stage, root: Path) -> float:
         "seconds": round(seconds, 1),
         "estimate_s": round(stage.estimate_s, 1),
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+        "code": code_fingerprint(),
     }
     partial = folder / (RECORD_NAME + ".partial")
     partial.write_text(json.dumps(record, indent=2))
@@ -92,15 +127,33 @@ def run_stage(stage: Stage, root: Path) -> float:
     return seconds
 
 
+def stages_from_other_code(stages: Sequence[Stage], root: Path) -> list[tuple[Stage, dict | None]]:
+    """The done stages whose record names other code than the running one (or none), with that record's code."""
+    current = code_fingerprint()
+    other = []
+    for stage in stages:
+        record = stage_record(stage, root)
+        if record is not None and record.get("code") != current:
+            other.append((stage, record.get("code")))
+    return other
+
+
 def run_stages(
-    stages: Sequence[Stage], root: Path, *, max_hours: float | None = None, progress: bool = True
+    stages: Sequence[Stage],
+    root: Path,
+    *,
+    max_hours: float | None = None,
+    progress: bool = True,
+    plan_stages: Sequence[Stage] | None = None,
 ) -> list[Stage]:
     """Run every stage not yet done, in order; returns the stages it ran.
 
-    With ``max_hours`` a stage after the first is started only if its estimate still fits in the budget; the run
-    then stops and a later call goes on from there. The progress bar counts estimated seconds, so its ETA follows
-    the real pace.
+    A stage whose inputs (looked up in ``plan_stages``, by default ``stages``) are not all done is skipped with a
+    message, so that ``--only eval`` never evaluates a training that has not finished. With ``max_hours`` a stage
+    after the first is started only if its estimate still fits in the budget; the run then stops and a later call
+    goes on from there. The progress bar counts estimated seconds, so its ETA follows the real pace.
     """
+    by_name = {stage.name: stage for stage in (plan_stages if plan_stages is not None else stages)}
     todo = [stage for stage in stages if stage_status(stage, root) != DONE]
     budget_s = None if max_hours is None else max_hours * 3600.0
     bar = tqdm(
@@ -110,11 +163,24 @@ def run_stages(
         bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix} [{elapsed}<{remaining}]",
         disable=not progress,
     )
+    by_code: dict[str, list[str]] = {}
+    for stage, code in stages_from_other_code(stages, root):
+        by_code.setdefault(describe_fingerprint(code), []).append(stage.name)
+    for code, names in by_code.items():
+        bar.write(
+            f"note: {len(names)} done stages ({', '.join(names)}) were made by {code}, not by the running "
+            f"{describe_fingerprint(code_fingerprint())}; they are kept (delete a stage's folder to make it again)"
+        )
     ran: list[Stage] = []
     start = time.monotonic()
     for index, stage in enumerate(todo):
+        waiting = [name for name in stage.inputs if stage_status(by_name[name], root) != DONE]
+        if waiting:
+            bar.write(f"skipped {stage.name}: its inputs {', '.join(waiting)} are not done")
+            bar.update(round(stage.estimate_s))
+            continue
         elapsed = time.monotonic() - start
-        if budget_s is not None and index > 0 and elapsed + stage.estimate_s > budget_s:
+        if budget_s is not None and ran and elapsed + stage.estimate_s > budget_s:
             bar.write(
                 f"stopping within --max_hours {max_hours}: {len(todo) - index} stages left "
                 f"(about {format_duration(sum(s.estimate_s for s in todo[index:]))}); run the same command again"

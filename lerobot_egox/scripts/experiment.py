@@ -27,8 +27,9 @@ from lerobot_egox.experiment.plans import (
     Plan,
     Target,
 )
+from lerobot_egox.experiment.provenance import code_fingerprint, describe_fingerprint
 from lerobot_egox.experiment.results import collect_rows, write_results
-from lerobot_egox.experiment.runner import DONE, describe, run_stages, stage_status
+from lerobot_egox.experiment.runner import DONE, RunFolderBusy, describe, run_folder_lock, run_stages, stage_status
 from lerobot_egox.experiment.stages import STAGE_KINDS, Stage, build_stages
 from lerobot_egox.scripts.flags import add_flag
 
@@ -47,6 +48,7 @@ def write_plan_record(plan: Plan, stages: list[Stage], root: Path) -> None:
     record = {
         "plan": {**asdict(plan), "targets": [str(t) for t in plan.targets]},
         "seeds": seeds_record(plan),
+        "code": code_fingerprint(),
         "stages": [{"name": s.name, "key": s.key, "directory": s.directory} for s in stages],
     }
     (root / "plan.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -60,18 +62,27 @@ def report(plan: Plan, stages: list[Stage], root: Path) -> list[dict]:
     missing = [s.name for s in evals if stage_status(s, root) != DONE]
     header = (
         f"# egox-experiment, plan `{plan.name}`\n\n{plan.description}.\n\n"
+        f"Targets: {', '.join(str(t) for t in plan.targets)}. "
         f"Pretraining: {plan.pretraining} (held out: "
         + ("every target at once" if plan.pretraining == "shared" else "each target in its own pretraining")
         + f"). Demos: {plan.target_demos} per target, {plan.pretrain_demos} per pretraining (embodiment, task). "
         f"Seeds: collection {seeds['collect'][0]}-{seeds['collect'][1]}, training {seeds['train']}, "
         f"evaluation {seeds['eval'][0]}-{seeds['eval'][1]}.\n"
     )
+    codes = sorted({describe_fingerprint(code) for row in rows for code in row["code"]})
+    if codes:
+        header += f"\nCode that made the stages of these results: {'; '.join(codes)}.\n"
     if missing:
         header += f"\n{len(missing)} of {len(evals)} evaluations not run yet.\n"
     write_results(rows, root, header)
     title = f"plan {plan.name}"
-    plot_methods(rows, FIG3_METHODS, root / "fig3.png", f"Fig. 3: pretraining ({title})")
-    plot_methods(rows, FIG4_METHODS, root / "fig4.png", f"Fig. 4: embodiment dreaming on Scoop ({title})")
+    fig4_rows = [row for row in rows if Target(row["embodiment"], row["task"]).in_fig4]
+    for rows_drawn, methods, name, figure_title in (
+        (rows, FIG3_METHODS, "fig3.png", f"Fig. 3: pretraining ({title})"),
+        (fig4_rows, FIG4_METHODS, "fig4.png", f"Fig. 4: embodiment dreaming on Scoop ({title})"),
+    ):
+        if not plot_methods(rows_drawn, methods, root / name, figure_title):
+            (root / name).unlink(missing_ok=True)  # a figure of an earlier run would no longer match results.json
     return rows
 
 
@@ -122,14 +133,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"costs: {plan.cost_source}")
         return 0
     root.mkdir(parents=True, exist_ok=True)
-    write_plan_record(plan, stages, root)
     try:
-        run_stages(selected, root, max_hours=args.max_hours, progress=not args.no_progress)
-    except CommandError as error:
+        with run_folder_lock(root):
+            write_plan_record(plan, stages, root)
+            run_stages(selected, root, max_hours=args.max_hours, progress=not args.no_progress, plan_stages=stages)
+            rows = report(plan, stages, root)
+    except (CommandError, RunFolderBusy) as error:
         print(f"egox-experiment: {error}", file=sys.stderr)
         return 1
-    rows = report(plan, stages, root)
-    print(f"{len(rows)} results in {root / 'results.md'}, figures {root / 'fig3.png'} and {root / 'fig4.png'}")
+    figures = " and ".join(str(root / name) for name in ("fig3.png", "fig4.png") if (root / name).is_file())
+    print(f"{len(rows)} results in {root / 'results.md'}" + (f", figures {figures}" if figures else ""))
     return 0
 
 

@@ -44,8 +44,23 @@ def _read_json(path: Path, expected: type) -> dict | list:
     return value
 
 
-def eval_row(eval_dir: Path, seed: int | None) -> dict:
-    """The report row of one ``lerobot-eval`` output evaluated with ``--seed=seed``; its run is the folder's name."""
+def distinct_run_names(inputs: Sequence[Path]) -> list[str]:
+    """A name per input folder: its own name, or as many of its parents as tell it from the others
+    (``eval/act_z1-1a/eval`` and ``eval/mxt_z1-2b/eval`` are ``act_z1-1a/eval`` and ``mxt_z1-2b/eval``)."""
+    paths = [path.resolve() for path in inputs]
+    twice = sorted({str(path) for path in paths if paths.count(path) > 1})
+    if twice:
+        raise ValueError(f"{', '.join(twice)}: given more than once")
+    depth = 1
+    while True:
+        names = ["/".join(path.parts[-depth:]) for path in paths]
+        if len(set(names)) == len(names):
+            return names
+        depth += 1
+
+
+def eval_row(eval_dir: Path, seed: int | None, run: str) -> dict:
+    """The report row of one ``lerobot-eval`` output evaluated with ``--seed=seed``, named ``run``."""
     eval_info = eval_dir / EVAL_INFO_FILE
     tasks = _read_json(eval_info, dict).get("per_task", [])
     if any("task_group" not in task or "metrics" not in task for task in tasks):
@@ -65,7 +80,7 @@ def eval_row(eval_dir: Path, seed: int | None) -> dict:
         ) from None
     return {
         "source": str(eval_dir),
-        "run": eval_dir.resolve().name,
+        "run": run,
         "embodiment": embodiment,
         "task": task,
         "variant": variant,
@@ -74,9 +89,9 @@ def eval_row(eval_dir: Path, seed: int | None) -> dict:
     }
 
 
-def experiment_rows(experiment_dir: Path, prefix_runs: bool) -> list[dict]:
+def experiment_rows(experiment_dir: Path, prefix: str | None) -> list[dict]:
     """The report rows of an ``egox-experiment`` run (its ``results.json`` rows); a row's run is its method, after
-    the folder's name when ``prefix_runs`` (several experiments in one report)."""
+    ``prefix/`` when given (several experiments in one report)."""
     results = experiment_dir / EXPERIMENT_RESULTS_FILE
     rows = _read_json(results, list)
     required = ("embodiment", "task", "variant", "method", *SUMMARY_KEYS)
@@ -90,7 +105,7 @@ def experiment_rows(experiment_dir: Path, prefix_runs: bool) -> list[dict]:
     return [
         {
             "source": str(experiment_dir),
-            "run": f"{experiment_dir.resolve().name}/{row['method']}" if prefix_runs else row["method"],
+            "run": f"{prefix}/{row['method']}" if prefix else row["method"],
             **row,
         }
         for row in rows
@@ -101,11 +116,11 @@ def collect_report_rows(inputs: Sequence[Path], seed: int | None) -> list[dict]:
     """One row per evaluation of every input folder, in the order given."""
     rows: list[dict] = []
     several_experiments = sum((path / EXPERIMENT_RESULTS_FILE).is_file() for path in inputs) > 1
-    for path in inputs:
+    for path, name in zip(inputs, distinct_run_names(inputs), strict=True):
         if (path / EVAL_INFO_FILE).is_file():
-            rows.append(eval_row(path, seed))
+            rows.append(eval_row(path, seed, name))
         elif (path / EXPERIMENT_RESULTS_FILE).is_file():
-            rows += experiment_rows(path, prefix_runs=several_experiments)
+            rows += experiment_rows(path, prefix=name if several_experiments else None)
         else:
             raise FileNotFoundError(
                 f"{path}: has neither {EVAL_INFO_FILE} (a lerobot-eval --output_dir) nor {EXPERIMENT_RESULTS_FILE} "

@@ -2,7 +2,14 @@ import json
 
 import pytest
 
-from lerobot_egox.experiment.results import episode_metrics, markdown_table, mean_interval, wilson_interval
+from lerobot_egox.experiment.results import (
+    collect_rows,
+    episode_metrics,
+    markdown_table,
+    mean_interval,
+    wilson_interval,
+)
+from lerobot_egox.experiment.stages import Stage
 
 
 def test_wilson_interval_matches_the_textbook_values():
@@ -60,3 +67,51 @@ def test_markdown_table_lists_success_interval_and_score():
         "n_episodes": 10,
     }
     assert "| z1 | scoop | ood | act | 30 (11-60) | 0.550 | 10 |" in markdown_table([row])
+
+
+def write_done_stage(root, stage, finished, **record):
+    (root / stage.directory).mkdir(parents=True, exist_ok=True)
+    record = {"key": stage.key, "finished": finished, "code": {"commit": stage.kind}, **record}
+    (root / stage.directory / "stage.json").write_text(json.dumps(record))
+
+
+def trained_and_evaluated(root, trained_at, evaluated_at, last_step=3000):
+    """A done train stage whose ``checkpoints/last`` points to ``last_step`` and a done eval stage of it."""
+    training = Stage(
+        "train/act/z1_scoop", "train", ("lerobot-train",), (), "a" * 64, "train/act-a", 1.0, {"steps": 3000}
+    )
+    evaluation = Stage(
+        "eval/act/z1_scoop/id",
+        "eval",
+        ("lerobot-eval",),
+        (training.name,),
+        "b" * 64,
+        "eval/act-b",
+        1.0,
+        {"embodiment": "z1", "task": "scoop", "variant": "id", "method": "act"},
+    )
+    checkpoints = root / training.output / "checkpoints"
+    for step in (2000, last_step):
+        (checkpoints / f"{step:06d}" / "training_state").mkdir(parents=True, exist_ok=True)
+        (checkpoints / f"{step:06d}" / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
+    (checkpoints / "last").symlink_to(f"{last_step:06d}")
+    (root / evaluation.output).mkdir(parents=True)
+    write_info(root / evaluation.output / "eval_info.json", [True, False], [1.0, 0.5])
+    write_done_stage(root, training, trained_at)
+    write_done_stage(root, evaluation, evaluated_at)
+    return [training, evaluation]
+
+
+def test_a_row_names_the_checkpoint_and_step_it_evaluated_and_the_code_of_its_stages(tmp_path):
+    stages = trained_and_evaluated(tmp_path, "2026-12-16T10:00:00+00:00", "2026-12-16T11:00:00+00:00", last_step=2500)
+    (row,) = collect_rows(stages, tmp_path)
+    assert row["checkpoint"] == "train/act-a/train/checkpoints/002500/pretrained_model"
+    assert row["training_steps"] == 2500  # what LeRobot saved, not the plan's 3000
+    assert row["code"] == [{"commit": "eval"}, {"commit": "train"}]
+    assert (row["success_rate"], row["score"]) == (0.5, 0.75)
+
+
+def test_an_evaluation_made_before_its_training_finished_is_refused(tmp_path):
+    stages = trained_and_evaluated(tmp_path, "2026-12-16T12:00:00+00:00", "2026-12-16T11:00:00+00:00")
+    with pytest.raises(ValueError, match=r"eval/act/z1_scoop/id \(eval/act-b\) evaluated train/act/z1_scoop before"):
+        collect_rows(stages, tmp_path)

@@ -2,7 +2,18 @@ import dataclasses
 import json
 import sys
 
-from lerobot_egox.experiment.runner import DONE, PENDING, describe, run_stages, stage_status
+import pytest
+
+from lerobot_egox.experiment.provenance import code_fingerprint
+from lerobot_egox.experiment.runner import (
+    DONE,
+    PENDING,
+    RunFolderBusy,
+    describe,
+    run_folder_lock,
+    run_stages,
+    stage_status,
+)
 from lerobot_egox.experiment.stages import Stage
 
 HOUR_S = 3600.0
@@ -42,3 +53,35 @@ def test_a_stage_runs_with_its_environment_variables(tmp_path):
     run_stages([threaded], tmp_path, progress=False)
     assert (tmp_path / directory / "log.txt").read_text().splitlines()[-1] == "7"
     assert json.loads((tmp_path / directory / "stage.json").read_text())["env"] == {"OMP_NUM_THREADS": "7"}
+
+
+def test_a_stage_waits_until_its_inputs_are_done(tmp_path, capsys):
+    training = python_stage("training", "d")
+    evaluation = dataclasses.replace(python_stage("evaluation", "e"), inputs=(training.name,))
+    plan = [training, evaluation]
+    assert run_stages([evaluation], tmp_path, progress=False, plan_stages=plan) == []  # as with --only eval
+    assert f"skipped {evaluation.name}: its inputs {training.name} are not done" in capsys.readouterr().out
+    assert stage_status(evaluation, tmp_path) == PENDING
+    assert run_stages(plan, tmp_path, progress=False) == plan
+
+
+def test_one_process_at_a_time_runs_the_stages_of_a_folder(tmp_path):
+    busy = pytest.raises(RunFolderBusy, match=f"another egox-experiment is running in {tmp_path}")
+    with run_folder_lock(tmp_path), busy, run_folder_lock(tmp_path):
+        pass
+    with run_folder_lock(tmp_path):  # released when the first run ends
+        pass
+
+
+def test_a_record_names_the_code_that_made_it_and_stages_of_other_code_are_noted(tmp_path, capsys):
+    stage = python_stage("first", "a")
+    run_stages([stage], tmp_path, progress=False)
+    record_path = tmp_path / stage.directory / "stage.json"
+    record = json.loads(record_path.read_text())
+    assert record["code"] == code_fingerprint() and record["code"]["lerobot"]
+    assert run_stages([stage], tmp_path, progress=False) == []
+    assert "note:" not in capsys.readouterr().out
+    other = {**record["code"], "commit": "0123456789" * 4, "dirty": False}
+    record_path.write_text(json.dumps({**record, "code": other}))
+    assert run_stages([stage], tmp_path, progress=False) == []  # kept, not made again
+    assert "note: 1 done stages (eval/first) were made by commit 0123456789, lerobot" in capsys.readouterr().out

@@ -106,6 +106,17 @@ def test_runs_of_several_experiments_are_told_apart(tmp_path: Path, capsys: pyte
     assert [row["run"] for row in rows] == ["cpu_a/act", "cpu_b/act"]
 
 
+def test_evals_in_folders_of_one_name_are_told_apart_by_their_parents(tmp_path: Path, capsys: pytest.CaptureFixture):
+    """egox-experiment writes every lerobot-eval output to ``eval/<cell>-<key>/eval``: each keeps its own bars."""
+    first = write_eval(tmp_path / "eval" / "act_z1-1a" / "eval", "z1_scoop_id", [True, False], [1.0, 0.5])
+    second = write_eval(tmp_path / "eval" / "mxt_z1-2b" / "eval", "z1_scoop_id", [True, True], [1.0, 1.0])
+    assert egox_report(capsys, first, second, "--out", tmp_path / "report") == (0, "")
+    rows = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert [(row["run"], row["success_rate"]) for row in rows] == [("act_z1-1a/eval", 0.5), ("mxt_z1-2b/eval", 1.0)]
+    status, stderr = egox_report(capsys, first, first, "--out", tmp_path / "report_twice")
+    assert status == 1 and f"{first}: given more than once" in stderr
+
+
 def test_an_eval_without_an_egox_task_group_names_the_file_and_field(tmp_path: Path, capsys: pytest.CaptureFixture):
     evaluation = write_eval(tmp_path / "old_eval", "egox", [True], [1.0])
     status, stderr = egox_report(capsys, evaluation, "--out", tmp_path / "report")
