@@ -199,3 +199,67 @@ def test_decoder_runs_on_one_thread(video: Path, monkeypatch):
     monkeypatch.setattr(sparse_video_decoding.av, "open", open_and_record)
     decode_video_frames_pyav_sparse(video, [0.0, 5 / FPS], TOLERANCE_S)
     assert [stream.codec_context.thread_count for stream in streams] == [sparse_video_decoding.DECODER_THREADS] == [1]
+
+
+class _CountingFrame:
+    """A decoded frame that counts its conversions to an array."""
+
+    def __init__(self, frame: av.VideoFrame, counts: dict[str, int]) -> None:
+        self._frame, self._counts = frame, counts
+
+    def __getattr__(self, name: str):
+        return getattr(self._frame, name)
+
+    def to_ndarray(self, *args, **kwargs):
+        self._counts["converted"] += 1
+        return self._frame.to_ndarray(*args, **kwargs)
+
+
+class _CountingContainer:
+    """``av.open``'s container, counting the frames its decoders yield."""
+
+    def __init__(self, container, counts: dict[str, int]) -> None:
+        self._container, self._counts = container, counts
+
+    def __getattr__(self, name: str):
+        return getattr(self._container, name)
+
+    def __enter__(self):
+        self._container.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self._container.__exit__(*exc)
+
+    def decode(self, *args, **kwargs):
+        for frame in self._container.decode(*args, **kwargs):
+            self._counts["decoded"] += 1
+            yield _CountingFrame(frame, self._counts)
+
+
+def test_far_apart_timestamps_decode_few_frames_and_convert_only_the_returned_ones(monkeypatch, tmp_path):
+    """Keyframes every 12 frames, three timestamps 25 frames apart: LeRobot decodes and converts every frame from the
+    first to the last, the sparse decoder one run of at most a GOP per timestamp and converts three frames."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for index in range(FRAMES):
+        Image.fromarray(np.full((32, 32, 3), 3 * index, dtype=np.uint8)).save(folder / f"frame-{index:06d}.png")
+    path = tmp_path / "video.mp4"
+    gop = 12
+    encode_video_frames(folder, path, FPS, VideoEncoderConfig(vcodec="libsvtav1", g=gop))
+    counts = {"decoded": 0, "converted": 0}
+    real_open = av.open
+    monkeypatch.setattr(av, "open", lambda *args, **kwargs: _CountingContainer(real_open(*args, **kwargs), counts))
+    timestamps = [5 / FPS, 30 / FPS, 55 / FPS]
+
+    def frames_used(decode) -> tuple[dict[str, int], torch.Tensor]:
+        counts.update(decoded=0, converted=0)
+        frames = decode(path, timestamps, TOLERANCE_S, return_uint8=True)
+        return dict(counts), frames
+
+    stock, stock_frames = frames_used(decode_video_frames_pyav)
+    sparse, sparse_frames = frames_used(decode_video_frames_pyav_sparse)
+    assert torch.equal(sparse_frames, stock_frames)
+    assert stock == {"decoded": 56, "converted": 56}  # frames 0 (the keyframe before the first) to 55
+    assert sparse["converted"] == len(timestamps)
+    assert sparse["decoded"] <= len(timestamps) * gop
