@@ -1,10 +1,12 @@
-"""Are MXT+'s dreaming targets informative? Their spread and the dreaming loss against a constant predictor.
+"""Are MXT+'s dreaming targets informative? Their spread and the dreaming loss against a constant and a copy.
 
 Trains MXT+ on an EgoX dataset (the training step of lerobot-train: forward, backward, clip, optimizer step,
 ``policy.update()``) and prints, at step 0 and at checkpoints: the mean pairwise cosine of the teacher's raw
 latents and of the centred targets over one batch (1 = all targets the same vector), the action and dreaming
-losses, and the dreaming loss over that of the best constant prediction of the batch's targets (below 1: the
-dreams carry information about the sample; 1 or more: a constant would do as well).
+losses, the dreaming loss over that of the best constant prediction of the batch's targets (below 1: the
+dreams carry information about the sample; 1 or more: a constant would do as well), and over that of copying the
+present, the teacher's centred latent of the current frame predicted for every offset (below 1: the dreams
+predict where the scene goes, not only where it is).
 
     .venv/bin/python benchmarks/bench_dreaming.py --root data/xarm7_sort --steps 300
 """
@@ -53,6 +55,28 @@ def _raw_latent_cosine(policy, batch) -> float:
     return float(_mean_pairwise_cosine(latents[~policy._dream_pad(batch, rows)]))
 
 
+def present_only(batch: dict) -> dict:
+    """The batch with every loaded observation frame replaced by the current one (padding flags kept)."""
+    return {
+        key: value[:, :1].expand_as(value) if key.startswith("observation.") and not key.endswith("_is_pad") else value
+        for key, value in batch.items()
+    }
+
+
+def copy_loss(policy, batch) -> float:
+    """The dreaming loss (Eq. 6, mean over the unpadded offsets) of predicting, at every offset, the teacher's
+    centred latent of the current frame: the targets of a batch whose future frames are all the present one."""
+    import torch
+
+    present = present_only(batch)
+    losses = []
+    for name, rows in policy._groups(batch):
+        valid = ~policy._dream_pad(batch, rows)
+        copied = policy._dream_targets(name, present, rows)
+        losses.append(policy._latent_loss(copied, policy._dream_targets(name, batch, rows))[valid])
+    return float(torch.cat(losses).mean())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, required=True, help="an EgoX dataset (one embodiment)")
@@ -80,17 +104,23 @@ def main() -> None:
     probe = next(stream)
 
     rows = []
-    print(f"{'step':>5} {'raw cos':>8} {'target cos':>10} {'action':>8} {'dream':>8} {'dream/const':>11}")
+    print(
+        f"{'step':>5} {'raw cos':>8} {'target cos':>10} {'action':>8} {'dream':>8} {'dream/const':>11} "
+        f"{'dream/copy':>10}"
+    )
     for step in itertools.count():
         if step % args.every == 0 or step == args.steps:
             policy.eval()
             with torch.no_grad():
                 _, info = policy.forward(probe)
-            row = {"step": step, "raw_latent_cos": _raw_latent_cosine(policy, probe), **info}
+                copied = copy_loss(policy, probe)
+            row = {"step": step, "raw_latent_cos": _raw_latent_cosine(policy, probe), **info, "copy_loss": copied}
+            row["dream_vs_copy"] = info["dream_loss"] / max(copied, 1e-12)
             rows.append(row)
             print(
                 f"{step:>5} {row['raw_latent_cos']:>8.3f} {info['dream_target_cos']:>10.3f} "
-                f"{info['action_loss']:>8.4f} {info['dream_loss']:>8.4f} {info['dream_vs_constant']:>11.3f}"
+                f"{info['action_loss']:>8.4f} {info['dream_loss']:>8.4f} {info['dream_vs_constant']:>11.3f} "
+                f"{row['dream_vs_copy']:>10.3f}"
             )
         if step == args.steps:
             break

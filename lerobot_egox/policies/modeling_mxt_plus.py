@@ -558,10 +558,11 @@ class MXTPlusPolicy(PreTrainedPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: Any, *, dataset_stats: dict | None = None, **kwargs: Any):
         """Load a checkpoint; with ``dataset_stats`` (finetuning) the dataset's per-embodiment statistics replace
-        the checkpoint's for the embodiments that dataset has."""
+        the checkpoint's for the embodiments that dataset has (derived from its files where ``meta/stats.json`` lost
+        them, as when the policy is built)."""
         policy = super().from_pretrained(pretrained_name_or_path, dataset_stats=dataset_stats, **kwargs)
         if dataset_stats is not None:
-            policy.set_embodiment_stats(dataset_stats)
+            policy.set_embodiment_stats(with_embodiment_stats(dataset_stats, kwargs.get("dataset_meta")))
         return policy
 
     def get_optim_params(self) -> list[dict]:
@@ -733,10 +734,13 @@ class MXTPlusPolicy(PreTrainedPolicy):
     def _action_losses(
         self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None, valid: Tensor
     ) -> dict:
-        """Per action slot: per-sample masked error (:meth:`_action_errors`) on normalised actions (mean over the valid
-        dims of the unpadded steps, ``valid`` from :meth:`_target_valid`) and which samples have any valid target.
-        With ``action_frame=chunk_relative`` the EE-pose targets are relative to the chunk's first frame
-        (``lerobot_egox.policies.action_frames``) and valid only where the current frame has the reference pose."""
+        """Per action slot: per-sample masked error (:meth:`_action_errors`) on normalised actions and which samples
+        have any valid target (``valid`` from :meth:`_target_valid`). Each chunk step's error is the mean over its
+        valid dims; the sample's is the sum over the chunk's steps divided by the horizon ``chunk_size`` (Eq. 17's
+        ``1/h``), so a step without a valid target (padding past the episode end, a hand out of view) counts 0 and a
+        sample near an episode's end weighs as many steps as it has. With ``action_frame=chunk_relative`` the EE-pose
+        targets are relative to the chunk's first frame (``lerobot_egox.policies.action_frames``) and valid only where
+        the current frame has the reference pose."""
         norm = self.embodiment_modules[name].normalizer
         action, valid = self._take(batch[layout.ACTION_KEY], rows), self._take(valid, rows)
         if self.chunk_frames is not None:
@@ -748,8 +752,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
         out = {}
         for slot in self.embodiment_modules[name].action_slots:
             sl = layout.ACTION.offsets[slot]
-            total = weight[..., sl].sum((1, 2))
-            out[slot] = (err[..., sl].sum((1, 2)) / total.clamp_min(1.0), total > 0)
+            step_dims = weight[..., sl].sum(2)
+            step_error = err[..., sl].sum(2) / step_dims.clamp_min(1.0)
+            out[slot] = (step_error.sum(1) / self.config.chunk_size, step_dims.sum(1) > 0)
         return out
 
     def _action_errors(self, name: str, hidden: Tensor, target: Tensor) -> Tensor:
@@ -911,7 +916,9 @@ class MXTPlusPolicy(PreTrainedPolicy):
         """Training loss (Eq. 16 with the weighting of docs/mxt_plus.md): the mixture-weighted mean over samples of
         each sample's action loss (the mean over its valid action slots), plus the mixture-weighted mean over the
         samples with a valid dream offset of ``dream_loss_weight`` times their dreaming loss.
-        ``reduction="none"`` returns each sample's action loss plus its weighted dreaming loss.
+        ``reduction="none"`` returns each sample's action loss plus its weighted dreaming loss, times the sample's
+        embodiment weight (mixture weight and ``embodiment_loss_weights``), so that ``lerobot-train
+        --sample_weighting`` keeps the embodiment balance on top of its own sample weights.
 
         Logs ``action_loss`` and ``dream_loss`` (those two means, the latter unweighted by ``dream_loss_weight``),
         and for dreaming ``dream_vs_constant`` (the dreaming loss over that of the best constant prediction of the
@@ -959,7 +966,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
             if target_cos:
                 info["dream_target_cos"] = torch.stack(target_cos).nanmean().item()
         if reduction == "none":
-            return per["action"] * per["action_ok"] + per["dream_weight"] * per["dream"] * per["dream_ok"], info
+            per_sample = per["action"] * per["action_ok"] + per["dream_weight"] * per["dream"] * per["dream_ok"]
+            return per["weight"] * per_sample, info
         return loss, info
 
     # ----- hub card -----------------------------------------------------------------------------------------------

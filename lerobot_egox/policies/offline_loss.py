@@ -119,7 +119,8 @@ def offline_action_loss(
     at ``dataset_root``, every frame of them one sample, as the policy's ``forward`` computes it in eval mode.
 
     Returns ``loss`` (the batch action losses weighted by the terms each averages, so that for a held-out set of one
-    embodiment it does not depend on ``batch_size``; MXT+ weighs a batch mixing embodiments by its mixture weights),
+    embodiment it does not depend on ``batch_size``; a saved MXT+ keeps no mixture weights, so a batch mixing
+    embodiments weighs every sample alike, whatever balance its training used),
     ``n_samples``, ``loss_type``, ``policy_type`` and the inputs. MXT+/MXT mask each chunk step with the action
     masks of the held-out dataset's frames (``ChunkActionMasks.from_dataset(dataset_root)``), since the checkpoint
     does not keep its training dataset's. Deterministic: fixed order, eval mode, seeded random draws.

@@ -15,7 +15,7 @@ from mxt_testing import build_policy, dataset_meta, training_batches
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import get_embodiment
-from lerobot_egox.policies.modeling_mxt_plus import COMPILED_METHODS, MXTPlusPolicy, MXTPolicy
+from lerobot_egox.policies.modeling_mxt_plus import ACTION_PAD_KEY, COMPILED_METHODS, MXTPlusPolicy, MXTPolicy
 from lerobot_egox.statistics import valid_stats
 
 ATOL = 1e-5
@@ -591,7 +591,8 @@ def test_loss_is_the_mixture_weighted_mean_of_per_sample_losses(two_embodiment_d
     weights = _sample_weights(policy, batch)
     assert not torch.allclose(weights, weights[:1].expand_as(weights)), "the mixture weights must differ here"
     loss, _ = policy.forward(batch)
-    assert loss.item() == pytest.approx(((per_sample * weights).sum() / weights.sum()).item(), rel=1e-5)
+    # reduction="none" gives each sample's loss times its embodiment weight (what --sample_weighting then scales)
+    assert loss.item() == pytest.approx((per_sample.sum() / weights.sum()).item(), rel=1e-5)
     # Without dreaming in the loss, the loss is the logged action loss.
     assert loss.item() == pytest.approx(info["action_loss"], rel=1e-5) and info["dream_loss"] > 0
     policy.config.dream_loss_weights = {}
@@ -623,6 +624,33 @@ def test_a_samples_action_loss_is_the_mean_over_its_slots(two_embodiment_dataset
     policy.config.action_loss_weights = {}
     expected = (per_slot["right_ee_pose"][0][row] + per_slot["right_ee_keypoints"][0][row]) / 2
     assert reference[xarm].item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_a_chunk_step_without_a_target_counts_zero_over_the_horizon(two_embodiment_dataset):
+    """Eq. 17's 1/h: a sample whose last chunk steps are padding (near its episode's end) has the sum of its valid
+    steps' errors (each the mean over the step's valid dims) over the whole horizon, not the mean of its valid steps,
+    so that it weighs as many steps as it has."""
+    policy = build_policy(two_embodiment_dataset).eval()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    horizon = policy.config.chunk_size
+    padded_from = horizon // 3
+    batch[ACTION_PAD_KEY] = batch[ACTION_PAD_KEY].clone()
+    batch[ACTION_PAD_KEY][:, padded_from:] = True
+    hidden, _ = policy._encode_batch(batch)
+    valid = policy._target_valid(batch)
+    rows = (_ids(batch) == 3).nonzero().squeeze(1)
+    per_slot = policy._action_losses("xarm7", hidden[rows], batch, rows, valid)
+    norm = policy.embodiment_modules["xarm7"].normalizer
+    weight = valid[rows].float()
+    target = (batch[layout.ACTION_KEY][rows] - norm.action_mean) / norm.action_std * weight
+    error = policy._action_errors("xarm7", hidden[rows], target) * weight
+    sl = layout.ACTION.offsets["right_ee_pose"]
+    step_error = error[..., sl].sum(2) / weight[..., sl].sum(2).clamp_min(1.0)
+    assert (weight[:, padded_from:, sl] == 0).all() and (weight[:, :padded_from, sl].sum(2) > 0).any()
+    loss, has_target = per_slot["right_ee_pose"]
+    torch.testing.assert_close(loss, step_error[:, :padded_from].sum(1) / horizon)
+    assert not torch.allclose(loss, step_error[:, :padded_from].mean(1))  # the mean of the valid steps differs
+    assert has_target.all()
 
 
 def test_mixture_weights_make_embodiments_weigh_alike():
@@ -749,9 +777,14 @@ def test_per_embodiment_statistics_dropped_by_stock_tools_are_derived_from_the_d
     stripped = build_policy(root)
     original = build_policy(two_embodiment_dataset)
     assert stripped.mixture_weights == pytest.approx(original.mixture_weights)
+    # Finetuning a checkpoint on the stripped dataset (lerobot-train's --policy.path) derives them the same way.
+    original.save_pretrained(tmp_path / "pretrained")
+    meta = dataset_meta(root, "local/stripped")
+    tuned = MXTPlusPolicy.from_pretrained(tmp_path / "pretrained", dataset_stats=meta.stats, dataset_meta=meta)
     for name in ("xarm7", "g1"):
         for buffer, value in original.embodiment_modules[name].normalizer.state_dict().items():
             torch.testing.assert_close(stripped.embodiment_modules[name].normalizer.state_dict()[buffer], value)
+            torch.testing.assert_close(tuned.embodiment_modules[name].normalizer.state_dict()[buffer], value)
 
 
 def test_actions_are_unnormalised_with_the_embodiment_statistics(two_embodiment_dataset):
