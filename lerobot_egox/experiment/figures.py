@@ -1,7 +1,8 @@
 """The paper's Fig. 3 (ACT vs MXT+ scratch vs MXT+ pretrained) and Fig. 4 (MXT vs MXT+ on Scoop) from result rows.
 
 Each figure is a 2 x 2 grid: success rate and task score (rows) in the id and ood variants (columns), one group of
-bars per target, one bar per method; success bars carry their 95% Wilson interval, score bars their t interval.
+bars per target, one bar per method; success bars carry their 95% Wilson interval, score bars their t interval. Rows
+with a ``label`` (the pooled means over targets) are drawn as a group of that name.
 """
 
 from __future__ import annotations
@@ -24,6 +25,11 @@ METHOD_LABELS = {
 }
 METRICS = (("success_rate", "ci95", "success rate"), ("score", "score_ci95", "task score"))
 BAR_GROUP_WIDTH = 0.8
+POOLED_LABEL = "pooled"  # the group of the means over the targets every method was evaluated on
+
+
+def _group(row: dict) -> str:
+    return row.get("label") or f"{row['embodiment']}:{row['task']}"
 
 
 def plot_methods(rows: Sequence[dict], methods: Sequence[str], path: Path, title: str) -> bool:
@@ -33,8 +39,8 @@ def plot_methods(rows: Sequence[dict], methods: Sequence[str], path: Path, title
     rows = [row for row in rows if row["method"] in methods]
     if not rows:
         return False
-    targets = list(dict.fromkeys(f"{row['embodiment']}:{row['task']}" for row in rows))
-    cells = {(f"{r['embodiment']}:{r['task']}", r["variant"], r["method"]): r for r in rows}
+    targets = list(dict.fromkeys(_group(row) for row in rows))
+    cells = {(_group(r), r["variant"], r["method"]): r for r in rows}
     width = BAR_GROUP_WIDTH / len(methods)
     figure, axes = plt.subplots(2, 2, figsize=(max(6.0, 1.6 * len(targets) + 3), 6.5), squeeze=False, sharey="row")
     for row_index, (metric, interval, label) in enumerate(METRICS):

@@ -65,22 +65,54 @@ def episode_metrics(eval_info: Path) -> tuple[list[bool], list[float], list[str]
     return successes, scores, videos
 
 
-def eval_summary(eval_info: Path, seed: int = EVAL_SEED) -> tuple[dict, list[str]]:
-    """Success rate with its Wilson interval, mean score with its t interval, episodes and seeds of one
-    ``lerobot-eval`` run evaluated with ``--seed=seed`` (its ``eval_info.json`` does not record seeds), and its
-    rollout video paths."""
-    successes, scores, videos = episode_metrics(eval_info)
+def summarize(successes: Sequence[bool], scores: Sequence[float]) -> dict:
+    """Success rate with its Wilson interval and mean score with its t interval of some episodes, and the
+    per-episode values they come from."""
     n = len(successes)
-    summary = {
+    return {
         "success_rate": sum(successes) / n,
         "ci95": list(wilson_interval(sum(successes), n)),
         "score": sum(scores) / n,
         "score_ci95": mean_interval(scores, bounds=SCORE_RANGE),
         "n_episodes": n,
-        "seed": seed,
-        "episode_seeds": [seed + i for i in range(n)],
+        "episode_successes": list(successes),
+        "episode_scores": list(scores),
     }
+
+
+def eval_summary(eval_info: Path, seed: int = EVAL_SEED) -> tuple[dict, list[str]]:
+    """:func:`summarize` of one ``lerobot-eval`` run evaluated with ``--seed=seed``, with its episodes' seeds (its
+    ``eval_info.json`` does not record them), and its rollout video paths."""
+    successes, scores, videos = episode_metrics(eval_info)
+    summary = summarize(successes, scores)
+    summary |= {"seed": seed, "episode_seeds": [seed + i for i in range(len(successes))]}
     return summary, videos
+
+
+def pooled_means(rows: Sequence[dict], methods: Sequence[str], comparison: str) -> list[dict]:
+    """Per variant, each of ``methods`` over the targets on which every one of them was evaluated (so that they are
+    compared on the same targets): :func:`summarize` of those cells' episodes pooled, one row per (variant, method)
+    with ``targets`` listing them and the ``comparison``'s name; none for a variant with fewer than two such
+    targets."""
+    means = []
+    for variant in dict.fromkeys(row["variant"] for row in rows):
+        cells = {(r["embodiment"], r["task"], r["method"]): r for r in rows if r["variant"] == variant}
+        targets = sorted(
+            {(e, t) for e, t, _ in cells if all((e, t, method) in cells for method in methods)},
+        )
+        if len(targets) < 2:
+            continue
+        for method in methods:
+            pooled = [cells[(e, t, method)] for e, t in targets]
+            summary = summarize(
+                [s for row in pooled for s in row["episode_successes"]],
+                [s for row in pooled for s in row["episode_scores"]],
+            )
+            target_names = [f"{e}:{t}" for e, t in targets]
+            means.append(
+                {"comparison": comparison, "targets": target_names, "variant": variant, "method": method, **summary}
+            )
+    return means
 
 
 def upstream_codes(stage: Stage, stages: dict[str, Stage], root: Path) -> list[dict | None]:
@@ -158,10 +190,15 @@ def _percent(value: float) -> str:
     return f"{100 * value:.0f}"
 
 
+def _score(row: dict) -> str:
+    interval = row.get("score_ci95")
+    return f"{row['score']:.3f}" + (f" ({interval[0]:.3f}-{interval[1]:.3f})" if interval else "")
+
+
 def markdown_table(rows: Sequence[dict]) -> str:
     """One line per (target, variant, method): success rate with its Wilson interval, score, episodes."""
     lines = [
-        "| embodiment | task | variant | method | success % (95% Wilson) | score | episodes |",
+        "| embodiment | task | variant | method | success % (95% Wilson) | score (95% t) | episodes |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     order = {method: i for i, method in enumerate(METHODS)}
@@ -169,13 +206,36 @@ def markdown_table(rows: Sequence[dict]) -> str:
         low, high = row["ci95"]
         lines.append(
             f"| {row['embodiment']} | {row['task']} | {row['variant']} | {row['method']} | "
-            f"{_percent(row['success_rate'])} ({_percent(low)}-{_percent(high)}) | {row['score']:.3f} | "
+            f"{_percent(row['success_rate'])} ({_percent(low)}-{_percent(high)}) | {_score(row)} | "
             f"{row['n_episodes']} |"
         )
     return "\n".join(lines) + "\n"
 
 
-def write_results(rows: Sequence[dict], root: Path, header: str) -> None:
-    """``results.json`` (the rows) and ``results.md`` (``header`` then the table)."""
+def means_table(means: Sequence[dict]) -> str:
+    """One line per (variant, method) of :func:`pooled_means`: pooled success with its Wilson interval, score with
+    its t interval, the targets and episodes pooled."""
+    lines = [
+        "| comparison | variant | method | success % (95% Wilson) | score (95% t) | targets | episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in means:
+        low, high = row["ci95"]
+        lines.append(
+            f"| {row['comparison']} | {row['variant']} | {row['method']} | "
+            f"{_percent(row['success_rate'])} ({_percent(low)}-{_percent(high)})"
+            f" | {_score(row)} | {', '.join(row['targets'])} | "
+            f"{row['n_episodes']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_results(rows: Sequence[dict], root: Path, header: str, means: Sequence[dict] = ()) -> None:
+    """``results.json`` (the rows), ``means.json`` (the pooled means) and ``results.md`` (``header``, the table and,
+    when there are any, the pooled means)."""
     (root / "results.json").write_text(json.dumps(list(rows), indent=2) + "\n")
-    (root / "results.md").write_text(header.rstrip() + "\n\n" + markdown_table(rows))
+    (root / "means.json").write_text(json.dumps(list(means), indent=2) + "\n")
+    text = header.rstrip() + "\n\n" + markdown_table(rows)
+    if means:
+        text += "\nPooled over the targets that every method of a comparison was evaluated on:\n\n" + means_table(means)
+    (root / "results.md").write_text(text)

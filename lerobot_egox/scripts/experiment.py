@@ -15,7 +15,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from lerobot_egox.commands import CommandError
-from lerobot_egox.experiment.figures import plot_methods
+from lerobot_egox.experiment.figures import POOLED_LABEL, plot_methods
 from lerobot_egox.experiment.plans import (
     COLLECT_ATTEMPTS_PER_DEMO,
     COLLECT_SEED,
@@ -28,7 +28,7 @@ from lerobot_egox.experiment.plans import (
     Target,
 )
 from lerobot_egox.experiment.provenance import code_fingerprint, describe_fingerprint
-from lerobot_egox.experiment.results import collect_rows, write_results
+from lerobot_egox.experiment.results import collect_rows, pooled_means, write_results
 from lerobot_egox.experiment.runner import DONE, RunFolderBusy, describe, run_folder_lock, run_stages, stage_status
 from lerobot_egox.experiment.stages import STAGE_KINDS, Stage, build_stages
 from lerobot_egox.scripts.flags import add_flag
@@ -74,15 +74,18 @@ def report(plan: Plan, stages: list[Stage], root: Path) -> list[dict]:
         header += f"\nCode that made the stages of these results: {'; '.join(codes)}.\n"
     if missing:
         header += f"\n{len(missing)} of {len(evals)} evaluations not run yet.\n"
-    write_results(rows, root, header)
     title = f"plan {plan.name}"
     fig4_rows = [row for row in rows if Target(row["embodiment"], row["task"]).in_fig4]
-    for rows_drawn, methods, name, figure_title in (
-        (rows, FIG3_METHODS, "fig3.png", f"Fig. 3: pretraining ({title})"),
-        (fig4_rows, FIG4_METHODS, "fig4.png", f"Fig. 4: embodiment dreaming on Scoop ({title})"),
-    ):
-        if not plot_methods(rows_drawn, methods, root / name, figure_title):
-            (root / name).unlink(missing_ok=True)  # a figure of an earlier run would no longer match results.json
+    comparisons = (
+        ("fig3", rows, FIG3_METHODS, f"Fig. 3: pretraining ({title})"),
+        ("fig4", fig4_rows, FIG4_METHODS, f"Fig. 4: embodiment dreaming on Scoop ({title})"),
+    )
+    means = [mean for name, cells, methods, _ in comparisons for mean in pooled_means(cells, methods, name)]
+    write_results(rows, root, header, means)
+    for name, cells, methods, figure_title in comparisons:
+        pooled = [{**mean, "label": POOLED_LABEL} for mean in means if mean["comparison"] == name]
+        if not plot_methods([*cells, *pooled], methods, root / f"{name}.png", figure_title):
+            (root / f"{name}.png").unlink(missing_ok=True)  # an earlier run's figure would no longer match the results
     return rows
 
 

@@ -7,6 +7,9 @@ from lerobot_egox.experiment.results import (
     episode_metrics,
     markdown_table,
     mean_interval,
+    means_table,
+    pooled_means,
+    summarize,
     wilson_interval,
 )
 from lerobot_egox.experiment.stages import Stage
@@ -115,3 +118,35 @@ def test_an_evaluation_made_before_its_training_finished_is_refused(tmp_path):
     stages = trained_and_evaluated(tmp_path, "2026-12-16T12:00:00+00:00", "2026-12-16T11:00:00+00:00")
     with pytest.raises(ValueError, match=r"eval/act/z1_scoop/id \(eval/act-b\) evaluated train/act/z1_scoop before"):
         collect_rows(stages, tmp_path)
+
+
+def cell(embodiment, task, variant, method, successes, scores):
+    return {
+        "embodiment": embodiment,
+        "task": task,
+        "variant": variant,
+        "method": method,
+        **summarize(successes, scores),
+    }
+
+
+def test_pooled_means_compare_methods_on_the_targets_they_all_have():
+    rows = [
+        cell("z1", "scoop", "id", "act", [False, False], [0.0, 0.25]),
+        cell("z1", "scoop", "id", "mxt", [True, False], [1.0, 0.5]),
+        cell("g1", "sort", "id", "act", [True, False, False], [1.0, 0.0, 0.5]),
+        cell("g1", "sort", "id", "mxt", [True, True, True], [1.0, 1.0, 1.0]),
+        cell("xarm7", "scoop", "id", "mxt", [True], [1.0]),  # act has no xarm7 cell: left out of both means
+        cell("z1", "scoop", "ood", "act", [False], [0.0]),
+        cell("z1", "scoop", "ood", "mxt", [True], [1.0]),  # one target in ood: no mean there
+    ]
+    means = pooled_means(rows, ["act", "mxt"], "fig3")
+    assert [(m["variant"], m["method"], m["targets"]) for m in means] == [
+        ("id", "act", ["g1:sort", "z1:scoop"]),
+        ("id", "mxt", ["g1:sort", "z1:scoop"]),
+    ]
+    act, mxt = means
+    assert (act["n_episodes"], act["success_rate"], act["score"]) == (5, 0.2, pytest.approx(0.35))
+    assert (mxt["n_episodes"], mxt["success_rate"]) == (5, 0.8)  # pooled episodes, not the mean of the rates
+    assert mxt["ci95"] == pytest.approx(wilson_interval(4, 5))
+    assert "| fig3 | id | mxt | 80 (38-96) | 0.900 (" in means_table(means)

@@ -8,7 +8,9 @@ from pathlib import Path
 import pytest
 
 from lerobot_egox.commands import CommandError, console_script
-from lerobot_egox.experiment.plans import PLANS, Target
+from lerobot_egox.experiment.figures import POOLED_LABEL
+from lerobot_egox.experiment.plans import FIG3_METHODS, PLANS, Target
+from lerobot_egox.experiment.results import summarize
 from lerobot_egox.experiment.runner import PENDING, RESUMABLE, run_stage, run_stages, stage_command, stage_status
 from lerobot_egox.experiment.stages import Stage, build_stages
 from lerobot_egox.scripts import experiment
@@ -130,24 +132,27 @@ def test_only_runs_the_stages_of_the_kinds_asked_for(tmp_path, monkeypatch, caps
 
 def test_fig4_shows_only_the_scoop_targets_and_a_figure_with_nothing_to_draw_is_removed(tmp_path, monkeypatch):
     def row(embodiment, task, method):
-        return {"embodiment": embodiment, "task": task, "variant": "id", "method": method, "code": [None]}
+        cell = {"embodiment": embodiment, "task": task, "variant": "id", "method": method, "code": [None]}
+        return cell | summarize([True, False], [1.0, 0.5])
 
-    rows = [row("z1", "scoop", "mxt_pretrained"), row("z1", "scoop", "mxt_plus_pretrained")]
-    rows += [row("g1", "sort", "mxt_plus_pretrained"), row("g1", "sort", "act")]
+    rows = [row("z1", "scoop", "mxt_pretrained")]
+    rows += [row(e, t, m) for e, t in (("z1", "scoop"), ("g1", "sort")) for m in FIG3_METHODS]
     drawn = {}
 
     def plot(rows_drawn, methods, path, title):
-        drawn[path.name] = {(r["embodiment"], r["method"]) for r in rows_drawn if r["method"] in methods}
+        drawn[path.name] = {
+            (r.get("label") or r["embodiment"], r["method"]) for r in rows_drawn if r["method"] in methods
+        }
         return bool(drawn[path.name])
 
     monkeypatch.setattr(experiment, "collect_rows", lambda stages, root: list(rows))
-    monkeypatch.setattr(experiment, "write_results", lambda rows, root, header: None)
+    monkeypatch.setattr(experiment, "write_results", lambda *args: None)
     monkeypatch.setattr(experiment, "plot_methods", plot)
     plan = PLANS["cpu"]
     experiment.report(plan, [], tmp_path)
-    assert drawn["fig4.png"] == {("z1", "mxt_pretrained"), ("z1", "mxt_plus_pretrained")}
-    assert ("g1", "act") in drawn["fig3.png"]
+    assert drawn["fig4.png"] == {("z1", "mxt_pretrained"), ("z1", "mxt_plus_pretrained")}  # one target: no pooled
+    assert ("g1", "act") in drawn["fig3.png"] and (POOLED_LABEL, "act") in drawn["fig3.png"]
     (tmp_path / "fig4.png").write_bytes(b"an earlier run's figure")
-    rows[:] = rows[2:]  # Sort targets only: nothing for Fig. 4
+    rows[:] = [r for r in rows if r["task"] == "sort"]  # Sort targets only: nothing for Fig. 4
     experiment.report(plan.with_targets((Target("g1", "sort"),)), [], tmp_path)
     assert drawn["fig4.png"] == set() and not (tmp_path / "fig4.png").exists()
