@@ -115,6 +115,11 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated stage kinds to run (of {', '.join(STAGE_KINDS)}), e.g. collect: the data first",
     )
     add_flag(parser, "--no_progress", deprecated="--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--report_only",
+        action="store_true",
+        help="run nothing: write results.json/md, means.json and the figures of the stages done in --out",
+    )
     args = parser.parse_args(argv)
 
     plan = PLANS[args.plan]
@@ -135,11 +140,14 @@ def main(argv: list[str] | None = None) -> int:
         print(describe(selected, root))
         print(f"costs: {plan.cost_source}")
         return 0
+    if args.report_only and not root.is_dir():
+        parser.error(f"--report_only needs a run folder; {root} does not exist")
     root.mkdir(parents=True, exist_ok=True)
     try:
         with run_folder_lock(root):
-            write_plan_record(plan, stages, root)
-            run_stages(selected, root, max_hours=args.max_hours, progress=not args.no_progress, plan_stages=stages)
+            if not args.report_only:
+                write_plan_record(plan, stages, root)
+                run_stages(selected, root, max_hours=args.max_hours, progress=not args.no_progress, plan_stages=stages)
             rows = report(plan, stages, root)
     except (CommandError, RunFolderBusy) as error:
         print(f"egox-experiment: {error}", file=sys.stderr)

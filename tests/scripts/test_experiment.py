@@ -66,6 +66,18 @@ def test_a_second_run_skips_every_done_stage(smoke_run):
     assert run_stages(stages, smoke_run, progress=False) == []
 
 
+def test_report_only_rewrites_the_results_and_runs_nothing(smoke_run, monkeypatch, tmp_path):
+    expected = json.loads((smoke_run / "results.json").read_text())
+    for name in ("results.json", "results.md", "means.json", "fig3.png"):
+        (smoke_run / name).unlink()
+    monkeypatch.setattr(experiment, "run_stages", lambda *args, **kwargs: pytest.fail("--report_only ran stages"))
+    assert main(["--plan", "smoke", "--out", str(smoke_run), "--report_only"]) == 0
+    assert json.loads((smoke_run / "results.json").read_text()) == expected
+    assert (smoke_run / "fig3.png").read_bytes()[:4] == b"\x89PNG" and (smoke_run / "results.md").is_file()
+    with pytest.raises(SystemExit):
+        main(["--plan", "smoke", "--out", str(tmp_path / "nothing"), "--report_only"])
+
+
 def test_dry_run_lists_stages_with_status_and_estimate_and_runs_nothing(smoke_run, tmp_path, capsys):
     assert main(["--plan", "smoke", "--out", str(smoke_run), "--dry_run"]) == 0
     done = capsys.readouterr().out
