@@ -64,17 +64,22 @@ def present_only(batch: dict) -> dict:
 
 
 def copy_loss(policy, batch) -> float:
-    """The dreaming loss (Eq. 6, mean over the unpadded offsets) of predicting, at every offset, the teacher's
-    centred latent of the current frame: the targets of a batch whose future frames are all the present one."""
-    import torch
-
+    """The dreaming loss of predicting, at every offset, the teacher's centred latent of the current frame (the
+    targets of a batch whose future frames are all the present one), reduced as ``forward`` reduces the dreaming
+    loss: Eq. 6 averaged over each sample's unpadded offsets, then over the samples that have one, weighted by
+    their embodiment's weight. For the latent targets (``dream_target=latent``, the default)."""
     present = present_only(batch)
-    losses = []
+    total = weights = 0.0
     for name, rows in policy._groups(batch):
-        valid = ~policy._dream_pad(batch, rows)
+        valid = (~policy._dream_pad(batch, rows)).float()
         copied = policy._dream_targets(name, present, rows)
-        losses.append(policy._latent_loss(copied, policy._dream_targets(name, batch, rows))[valid])
-    return float(torch.cat(losses).mean())
+        per_offset = policy._latent_loss(copied, policy._dream_targets(name, batch, rows))
+        per_sample = (per_offset * valid).sum(1) / valid.sum(1).clamp_min(1.0)
+        weight = policy.mixture_weights.get(name, 1.0) * policy.config.embodiment_loss_weights.get(name, 1.0)
+        has_offset = valid.sum(1) > 0
+        total += float(weight * per_sample[has_offset].sum())
+        weights += weight * float(has_offset.sum())
+    return total / max(weights, 1e-12)
 
 
 def main() -> None:

@@ -9,7 +9,6 @@ carries the fingerprints of its training and its evaluation.
 
 from __future__ import annotations
 
-import functools
 import subprocess
 from importlib import metadata
 from pathlib import Path
@@ -37,10 +36,10 @@ def _git(package_dir: Path, *args: str) -> str | None:
     return done.stdout.strip() if done.returncode == 0 else None
 
 
-@functools.cache
 def code_fingerprint() -> dict[str, str | bool | None]:
     """``lerobot_egox`` and ``lerobot`` versions, the package's git commit and ``dirty`` (uncommitted changes to the
-    package's own files); commit and dirty are ``None`` outside a git checkout."""
+    package's own files); commit and dirty are ``None`` outside a git checkout. Read anew at every call (a commit
+    may land while a long run goes on), so the runner takes it just before a stage starts."""
     package_dir = Path(lerobot_egox.__file__).resolve().parent
     commit = _git(package_dir, "rev-parse", "HEAD")
     status = _git(package_dir, "status", "--porcelain", "--", ".") if commit else None

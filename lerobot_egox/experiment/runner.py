@@ -104,6 +104,7 @@ def run_stage(stage: Stage, root: Path) -> float:
     if stage_status(stage, root) == PENDING:
         shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True, exist_ok=True)
+    code = code_fingerprint()  # the code the stage's tool is about to import
     start = time.monotonic()
     try:
         run_command(command, log=folder / LOG_NAME, cwd=root, env=stage.env)
@@ -119,7 +120,7 @@ def run_stage(stage: Stage, root: Path) -> float:
         "seconds": round(seconds, 1),
         "estimate_s": round(stage.estimate_s, 1),
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),
-        "code": code_fingerprint(),
+        "code": code,
     }
     partial = folder / (RECORD_NAME + ".partial")
     partial.write_text(json.dumps(record, indent=2))
@@ -127,9 +128,12 @@ def run_stage(stage: Stage, root: Path) -> float:
     return seconds
 
 
-def stages_from_other_code(stages: Sequence[Stage], root: Path) -> list[tuple[Stage, dict | None]]:
-    """The done stages whose record names other code than the running one (or none), with that record's code."""
-    current = code_fingerprint()
+def stages_from_other_code(
+    stages: Sequence[Stage], root: Path, current: dict | None = None
+) -> list[tuple[Stage, dict | None]]:
+    """The done stages whose record names other code than ``current`` (default: the code now) or none, with that
+    record's code."""
+    current = code_fingerprint() if current is None else current
     other = []
     for stage in stages:
         record = stage_record(stage, root)
@@ -154,6 +158,11 @@ def run_stages(
     goes on from there. The progress bar counts estimated seconds, so its ETA follows the real pace.
     """
     by_name = {stage.name: stage for stage in (plan_stages if plan_stages is not None else stages)}
+    unknown = sorted({name for stage in stages for name in stage.inputs if name not in by_name})
+    if unknown:
+        raise ValueError(
+            f"inputs {unknown} are not among the stages given; pass every stage of the plan as plan_stages"
+        )
     todo = [stage for stage in stages if stage_status(stage, root) != DONE]
     budget_s = None if max_hours is None else max_hours * 3600.0
     bar = tqdm(
@@ -163,13 +172,14 @@ def run_stages(
         bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix} [{elapsed}<{remaining}]",
         disable=not progress,
     )
+    current = code_fingerprint()
     by_code: dict[str, list[str]] = {}
-    for stage, code in stages_from_other_code(stages, root):
+    for stage, code in stages_from_other_code(stages, root, current):
         by_code.setdefault(describe_fingerprint(code), []).append(stage.name)
     for code, names in by_code.items():
         bar.write(
             f"note: {len(names)} done stages ({', '.join(names)}) were made by {code}, not by the running "
-            f"{describe_fingerprint(code_fingerprint())}; they are kept (delete a stage's folder to make it again)"
+            f"{describe_fingerprint(current)}; they are kept (delete a stage's folder to make it again)"
         )
     ran: list[Stage] = []
     start = time.monotonic()

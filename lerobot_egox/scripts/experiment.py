@@ -54,6 +54,20 @@ def write_plan_record(plan: Plan, stages: list[Stage], root: Path) -> None:
     (root / "plan.json").write_text(json.dumps(record, indent=2) + "\n")
 
 
+def check_report_folder(plan: Plan, root: Path) -> None:
+    """A folder to report on: one that a run of this plan and these targets wrote (its ``plan.json``)."""
+    record = root / "plan.json"
+    if not record.is_file():
+        raise ValueError(f"{record}: missing; --report_only needs the folder of an egox-experiment run")
+    written = json.loads(record.read_text())["plan"]
+    asked = {"name": plan.name, "targets": [str(t) for t in plan.targets]}
+    if {key: written.get(key) for key in asked} != asked:
+        raise ValueError(
+            f"{root} holds a run of plan {written.get('name')!r} on {written.get('targets')}, not {asked['name']!r} "
+            f"on {asked['targets']}: give the run's --plan and --targets"
+        )
+
+
 def report(plan: Plan, stages: list[Stage], root: Path) -> list[dict]:
     """Write results.json, results.md, fig3.png and fig4.png from every eval stage done so far."""
     rows = collect_rows(stages, root)
@@ -140,16 +154,17 @@ def main(argv: list[str] | None = None) -> int:
         print(describe(selected, root))
         print(f"costs: {plan.cost_source}")
         return 0
-    if args.report_only and not root.is_dir():
-        parser.error(f"--report_only needs a run folder; {root} does not exist")
-    root.mkdir(parents=True, exist_ok=True)
     try:
-        with run_folder_lock(root):
-            if not args.report_only:
+        if args.report_only:
+            check_report_folder(plan, root)
+            rows = report(plan, stages, root)  # reads done stages only, so it may run beside a run of the folder
+        else:
+            root.mkdir(parents=True, exist_ok=True)
+            with run_folder_lock(root):
                 write_plan_record(plan, stages, root)
                 run_stages(selected, root, max_hours=args.max_hours, progress=not args.no_progress, plan_stages=stages)
-            rows = report(plan, stages, root)
-    except (CommandError, RunFolderBusy) as error:
+                rows = report(plan, stages, root)
+    except (CommandError, RunFolderBusy, ValueError) as error:
         print(f"egox-experiment: {error}", file=sys.stderr)
         return 1
     figures = " and ".join(str(root / name) for name in ("fig3.png", "fig4.png") if (root / name).is_file())

@@ -13,7 +13,7 @@ def git(repo, *args):
 
 def fingerprint_of_package_at(monkeypatch, package_file):
     monkeypatch.setattr(lerobot_egox, "__file__", str(package_file))
-    return provenance.code_fingerprint.__wrapped__()  # not the cached fingerprint of the running package
+    return provenance.code_fingerprint()
 
 
 def test_the_commit_and_uncommitted_changes_to_the_package_are_recorded(tmp_path, monkeypatch):

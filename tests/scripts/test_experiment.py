@@ -74,8 +74,11 @@ def test_report_only_rewrites_the_results_and_runs_nothing(smoke_run, monkeypatc
     assert main(["--plan", "smoke", "--out", str(smoke_run), "--report_only"]) == 0
     assert json.loads((smoke_run / "results.json").read_text()) == expected
     assert (smoke_run / "fig3.png").read_bytes()[:4] == b"\x89PNG" and (smoke_run / "results.md").is_file()
-    with pytest.raises(SystemExit):
-        main(["--plan", "smoke", "--out", str(tmp_path / "nothing"), "--report_only"])
+    assert main(["--plan", "smoke", "--out", str(tmp_path / "nothing"), "--report_only"]) == 1
+    assert not (tmp_path / "nothing").exists()
+    before = (smoke_run / "results.json").read_text()
+    assert main(["--plan", "smoke", "--out", str(smoke_run), "--report_only", "--targets", "xarm7:sort"]) == 1
+    assert (smoke_run / "results.json").read_text() == before  # another plan's report would have emptied it
 
 
 def test_dry_run_lists_stages_with_status_and_estimate_and_runs_nothing(smoke_run, tmp_path, capsys):
