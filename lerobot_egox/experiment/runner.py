@@ -13,6 +13,9 @@ import contextlib
 import fcntl
 import json
 import shutil
+import signal
+import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from datetime import UTC, datetime
@@ -34,19 +37,30 @@ class RunFolderBusy(RuntimeError):
     """Another process is running the stages of the same run folder."""
 
 
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    sys.exit(128 + signum)
+
+
 @contextlib.contextmanager
 def run_folder_lock(root: Path) -> Iterator[None]:
     """Hold an exclusive lock on ``root`` while its stages run: a second process would take a running training
-    for an interrupted one, or empty the folder of a stage that is still running."""
+    for an interrupted one, or empty the folder of a stage that is still running.
+
+    While it is held, SIGTERM ends this process through Python's exit path (in the main thread), so the running
+    stage's tool is killed (``subprocess.run`` kills its child on the way out) before the lock is released."""
     root.mkdir(parents=True, exist_ok=True)
     with open(root / LOCK_NAME, "w") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise RunFolderBusy(f"another egox-experiment is running in {root}; wait for it to end") from None
+        in_main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, _exit_on_sigterm) if in_main_thread else None
         try:
             yield
         finally:
+            if in_main_thread:
+                signal.signal(signal.SIGTERM, previous)
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 

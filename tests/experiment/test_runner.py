@@ -1,7 +1,11 @@
 import dataclasses
 import json
+import signal
+import subprocess
 import sys
+import time
 
+import psutil
 import pytest
 
 from lerobot_egox.experiment.provenance import code_fingerprint
@@ -85,3 +89,25 @@ def test_a_record_names_the_code_that_made_it_and_stages_of_other_code_are_noted
     record_path.write_text(json.dumps({**record, "code": other}))
     assert run_stages([stage], tmp_path, progress=False) == []  # kept, not made again
     assert "note: 1 done stages (eval/first) were made by commit 0123456789, lerobot" in capsys.readouterr().out
+
+
+def test_sigterm_during_a_stage_ends_its_tool_before_the_lock_is_released(tmp_path):
+    """Killing egox-experiment with SIGTERM (a scheduler's stop) must not leave its lerobot-train running while a
+    second run could take the folder."""
+    script = (
+        "import sys, pathlib\n"
+        "from lerobot_egox.commands import run_command\n"
+        "from lerobot_egox.experiment.runner import run_folder_lock\n"
+        "with run_folder_lock(pathlib.Path(sys.argv[1])):\n"
+        "    run_command([sys.executable, '-c', 'import time; time.sleep(120)'])\n"
+    )
+    parent = psutil.Popen([sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while not parent.children() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    (tool,) = parent.children()
+    parent.send_signal(signal.SIGTERM)
+    assert parent.wait(timeout=30) == 128 + signal.SIGTERM
+    tool.wait(timeout=10)  # raises psutil.TimeoutExpired if the tool outlived the run
+    with run_folder_lock(tmp_path):  # and the folder is free again
+        pass
