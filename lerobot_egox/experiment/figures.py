@@ -7,6 +7,7 @@ with a ``label`` (the pooled means over targets) are drawn as a group of that na
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,6 +24,8 @@ METHOD_LABELS = {
     "mxt_plus_pretrained": "MXT+ (pretrained)",
     "mxt_pretrained": "MXT (pretrained, no dreaming)",
 }
+# One colour per method in every figure (matplotlib's default cycle), so MXT+ pretrained looks alike in Fig. 3 and 4.
+METHOD_COLORS = {"act": "C0", "mxt_plus_scratch": "C1", "mxt_plus_pretrained": "C2", "mxt_pretrained": "C3"}
 METRICS = (("success_rate", "ci95", "success rate"), ("score", "score_ci95", "task score"))
 BAR_GROUP_WIDTH = 0.8
 POOLED_LABEL = "pooled"  # the group of the means over the targets every method was evaluated on
@@ -42,6 +45,8 @@ def plot_methods(rows: Sequence[dict], methods: Sequence[str], path: Path, title
     targets = list(dict.fromkeys(_group(row) for row in rows))
     cells = {(_group(r), r["variant"], r["method"]): r for r in rows}
     width = BAR_GROUP_WIDTH / len(methods)
+    spare = itertools.cycle([f"C{i}" for i in range(10) if f"C{i}" not in METHOD_COLORS.values()])
+    colors = {method: METHOD_COLORS.get(method) or next(spare) for method in methods}  # other runs: unused colours
     figure, axes = plt.subplots(2, 2, figsize=(max(6.0, 1.6 * len(targets) + 3), 6.5), squeeze=False, sharey="row")
     for row_index, (metric, interval, label) in enumerate(METRICS):
         for column, variant in enumerate(VARIANTS):
@@ -57,7 +62,8 @@ def plot_methods(rows: Sequence[dict], methods: Sequence[str], path: Path, title
                     heights.append(value)
                     errors[0].append(max(0.0, value - bounds[0]))
                     errors[1].append(max(0.0, bounds[1] - value))
-                ax.bar(xs, heights, width, yerr=errors, capsize=2, label=METHOD_LABELS.get(method, method))
+                legend = METHOD_LABELS.get(method, method)
+                ax.bar(xs, heights, width, yerr=errors, capsize=2, color=colors[method], label=legend)
             ax.set_xticks(range(len(targets)), targets, rotation=30, ha="right")
             ax.set_ylim(0, 1.05)
             ax.set_title(f"{label}, {variant}")
