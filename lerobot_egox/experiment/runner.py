@@ -142,12 +142,8 @@ def run_stage(stage: Stage, root: Path) -> float:
     return seconds
 
 
-def stages_from_other_code(
-    stages: Sequence[Stage], root: Path, current: dict | None = None
-) -> list[tuple[Stage, dict | None]]:
-    """The done stages whose record names other code than ``current`` (default: the code now) or none, with that
-    record's code."""
-    current = code_fingerprint() if current is None else current
+def stages_from_other_code(stages: Sequence[Stage], root: Path, current: dict) -> list[tuple[Stage, dict | None]]:
+    """The done stages whose record names other code than ``current`` (or none), with that record's code."""
     other = []
     for stage in stages:
         record = stage_record(stage, root)
