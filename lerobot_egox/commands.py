@@ -7,8 +7,10 @@ that a training or an evaluation is always launched the same way.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -24,6 +26,33 @@ def cpu_train_env(policy_type: str) -> dict[str, str]:
     """Environment variables of a CPU ``lerobot-train`` run of ``policy_type``: its fastest torch thread count."""
     threads = CPU_TORCH_THREADS.get(policy_type)
     return {} if threads is None else {"OMP_NUM_THREADS": str(threads)}
+
+
+def _run_to_the_end(command: Sequence[str], **popen_options) -> int:
+    """Run ``command`` and return its exit status; the child is killed when this process leaves early.
+
+    ``subprocess.run`` kills its child on any exception, but only once ``Popen`` has returned: a SIGTERM whose
+    Python handler raises (``egox-experiment``'s, which ends the run) while the child is being forked and exec'd
+    would leave the child running. So a Python SIGTERM handler is held back until the child exists, then run.
+    """
+    held: list[int] = []
+    handler = signal.getsignal(signal.SIGTERM)
+    hold = callable(handler) and threading.current_thread() is threading.main_thread()
+    if hold:
+        signal.signal(signal.SIGTERM, lambda signum, frame: held.append(signum))
+    try:
+        process = subprocess.Popen(command, **popen_options)
+    finally:
+        if hold:
+            signal.signal(signal.SIGTERM, handler)
+    with process:
+        try:
+            for signum in held:
+                handler(signum, None)
+            return process.wait()
+        except BaseException:
+            process.kill()
+            raise
 
 
 class CommandError(RuntimeError):
@@ -127,15 +156,13 @@ def run_command(
     environment = None if env is None else os.environ | dict(env)
     if log is None:
         print("\n$ " + " ".join(command), flush=True)
-        status = subprocess.run(command, cwd=cwd, env=environment).returncode
+        status = _run_to_the_end(command, cwd=cwd, env=environment)
     else:
         log.parent.mkdir(parents=True, exist_ok=True)
         with log.open("a") as stream:
             stream.write("$ " + " ".join(command) + "\n")
             stream.flush()
-            status = subprocess.run(
-                command, cwd=cwd, env=environment, stdout=stream, stderr=subprocess.STDOUT
-            ).returncode
+            status = _run_to_the_end(command, cwd=cwd, env=environment, stdout=stream, stderr=subprocess.STDOUT)
     if status != 0:
         message = f"{Path(command[0]).name} exited with status {status}"
         if log is not None:
