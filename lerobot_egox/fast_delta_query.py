@@ -12,6 +12,10 @@ decoding the video frames.
 (``hf_dataset.select_columns(key)``, a zero-copy projection that keeps the transform), so each query fetches and
 converts only its own column. The transform is column-wise, so items are identical (keys, dtypes, values,
 ``*_is_pad``); when the table carries any other format or transform the reader defers to LeRobot's own query.
+A numeric column (numbers or fixed-size lists of them, the state, action, mask, id and timestamp columns) is
+converted straight from arrow's buffers into the tensor the transform's ``torch.tensor`` calls would stack (floats
+in torch's default dtype, integers as int64), instead of row by row through Python lists: an action chunk of 30
+to 100 rows was that many ``torch.tensor`` calls. Other columns take the transform's path.
 
 ``install()`` (called when ``lerobot_egox`` is imported) makes ``LeRobotDataset`` build this reader, only for the
 lerobot versions it was verified on (``lerobot_versions.VERIFIED_LEROBOT_VERSIONS``); otherwise it does nothing. Set
@@ -21,8 +25,9 @@ lerobot versions it was verified on (``lerobot_versions.VERIFIED_LEROBOT_VERSION
 The upstream fix is the same change inside ``lerobot/datasets/dataset_reader.py``: a cached
 ``_column_view(key)`` (``hf_dataset.select_columns(key)``, rebuilt when ``hf_dataset`` or its format changes),
 used by ``_query_hf_dataset`` as ``torch.stack(self._column_view(key)[relative_indices][key])`` and by
-``_get_query_timestamps`` for ``timestamp``. LeRobot's main branch has since done this (single-column views,
-plus batched ``get_items``); once a release with it is the minimum, drop this module.
+``_get_query_timestamps`` for ``timestamp``, with numeric columns converted from arrow in one call. LeRobot's main
+branch has since done the first part (single-column views, plus batched ``get_items``); once a release with both is
+the minimum, drop this module.
 """
 
 from __future__ import annotations
@@ -32,7 +37,9 @@ import os
 from typing import Any
 
 import datasets
+import pyarrow as pa
 import torch
+from datasets.formatting import query_table
 from lerobot.datasets import lerobot_dataset
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.io_utils import hf_transform_to_torch
@@ -45,6 +52,39 @@ STOCK_READER_ENV = "LEROBOT_EGOX_STOCK_DATASET_READER"
 """Environment variable; ``1`` keeps LeRobot's own reader."""
 
 _TIMESTAMP_KEY = "timestamp"
+
+
+def _transform_dtype(value_type: pa.DataType) -> torch.dtype | None:
+    """The dtype ``torch.tensor`` gives a Python value read from an arrow ``value_type`` (what
+    ``hf_transform_to_torch`` makes of it); ``None`` where the numeric path does not apply."""
+    if pa.types.is_floating(value_type):
+        return torch.get_default_dtype()
+    if pa.types.is_integer(value_type) and not pa.types.is_uint64(value_type):
+        return torch.int64
+    if pa.types.is_boolean(value_type):
+        return torch.bool
+    return None
+
+
+def numeric_rows(table: pa.Table, key: str) -> torch.Tensor | None:
+    """Column ``key`` of ``table`` as one tensor, row by row what ``hf_transform_to_torch`` makes of each row
+    (``torch.tensor`` of its Python value: floats in torch's default dtype, integers as int64), stacked; read from
+    arrow's buffers instead of through Python lists. ``None`` for any column but null-free numbers or fixed-size
+    lists of them (strings, nested or variable-length lists), which keep the transform's path."""
+    column = table.column(key).combine_chunks()
+    width = None
+    if pa.types.is_fixed_size_list(column.type):
+        width = column.type.list_size
+        values = column.flatten()
+    else:
+        values = column
+    dtype = _transform_dtype(values.type)
+    if dtype is None or column.null_count or values.null_count:
+        return None
+    array = values.to_numpy(zero_copy_only=False)
+    if width is not None:
+        array = array.reshape(len(column), width)
+    return torch.tensor(array, dtype=dtype)
 
 
 class ColumnViewDatasetReader(DatasetReader):
@@ -77,11 +117,17 @@ class ColumnViewDatasetReader(DatasetReader):
             return indices
         return [self._absolute_to_relative_idx[idx] for idx in indices]
 
+    def _query_column(self, key: str, indices: list[int]) -> torch.Tensor:
+        """Rows ``indices`` (absolute) of column ``key``, stacked as LeRobot's query stacks them."""
+        view, relative = self._column_view(key), self._relative(indices)
+        rows = numeric_rows(query_table(view.data, relative, indices=view._indices), key)
+        return torch.stack(view[relative][key]) if rows is None else rows
+
     def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
         if not self._column_views_valid():
             return super()._query_hf_dataset(query_indices)
         return {
-            key: torch.stack(self._column_view(key)[self._relative(q_idx)][key])
+            key: self._query_column(key, q_idx)
             for key, q_idx in query_indices.items()
             if key not in self._meta.video_keys
         }
@@ -94,8 +140,7 @@ class ColumnViewDatasetReader(DatasetReader):
         query_timestamps = {}
         for key in self._meta.video_keys:
             if query_indices is not None and key in query_indices:
-                rows = self._column_view(_TIMESTAMP_KEY)[self._relative(query_indices[key])]
-                query_timestamps[key] = torch.stack(rows[_TIMESTAMP_KEY]).tolist()
+                query_timestamps[key] = self._query_column(_TIMESTAMP_KEY, query_indices[key]).tolist()
             else:
                 query_timestamps[key] = [current_ts]
         return query_timestamps

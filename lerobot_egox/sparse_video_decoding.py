@@ -25,15 +25,19 @@ started with ``spawn`` gets it where it imports ``lerobot_egox``: with the colum
 (``fast_delta_query``), whose class it unpickles.
 
 The upstream fix is the same change inside ``decode_video_frames_pyav``: keep the decoded ``av.VideoFrame`` objects
-and convert only the selected ones, seek again for a timestamp that lies farther ahead than a seek costs, and let
-the caller choose the decoder's thread count (one in DataLoader workers).
+and convert only the selected ones, seek again for a timestamp that lies farther ahead than a seek costs, let the
+caller choose the decoder's thread count (one in DataLoader workers), and keep a few containers open (LeRobot's
+torchcodec path already caches its decoders per file).
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import logging
 import os
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import av
@@ -55,6 +59,57 @@ PYAV_BACKEND = "pyav"
 # took 0.8 to 1.3 ms per item on one thread against 1.9 to 2.7 ms by default (idle), and 1.3 to 2.1 ms against 8.4
 # to 9.1 ms while training ran on the cores. Workers decode in parallel with each other instead.
 DECODER_THREADS = 1
+# Open containers kept per thread: opening one (probing the file, setting up its decoder) took about as long as
+# decoding three 96x96 frames (1.0 to 1.3 ms per item on 2 cores). A LeRobot v3 dataset keeps many episodes in one
+# file per camera, so a few cover most items.
+OPEN_CONTAINERS = 8
+
+
+class _OpenContainers(threading.local):
+    """The last :data:`OPEN_CONTAINERS` video containers this thread opened, by path and file identity."""
+
+    def __init__(self) -> None:
+        self.containers: collections.OrderedDict[tuple, av.container.InputContainer] = collections.OrderedDict()
+
+
+_open_containers = _OpenContainers()
+
+
+def close_open_containers() -> None:
+    """Close the video containers this thread keeps open (they are also closed as newer ones push them out)."""
+    containers = _open_containers.containers
+    while containers:
+        containers.popitem()[1].close()
+
+
+def _forget_inherited_containers() -> None:
+    """In a forked child, drop (without closing: the parent still reads them) the parent's containers, whose file
+    offsets a child's reads would move under the parent."""
+    global _open_containers
+    _open_containers = _OpenContainers()
+
+
+os.register_at_fork(after_in_child=_forget_inherited_containers)
+
+
+@contextlib.contextmanager
+def _video_container(video_path: str) -> Iterator[av.container.InputContainer]:
+    """An open container of ``video_path``, reused while the file is unchanged; one that raised is closed."""
+    stat = os.stat(video_path)
+    key = (video_path, stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    containers = _open_containers.containers
+    container = containers.pop(key, None)
+    if container is None:
+        container = av.open(video_path)
+        container.streams.video[0].codec_context.thread_count = DECODER_THREADS
+    try:
+        yield container
+    except BaseException:
+        container.close()
+        raise
+    containers[key] = container
+    while len(containers) > OPEN_CONTAINERS:
+        containers.popitem(last=False)[1].close()
 
 
 def decode_video_frames_pyav_sparse(
@@ -65,9 +120,8 @@ def decode_video_frames_pyav_sparse(
     video_path = str(video_path)
     loaded_ts: list[float] = []
     loaded_frames: list[av.VideoFrame] = []
-    with av.open(video_path) as container:
+    with _video_container(video_path) as container:
         stream = container.streams.video[0]
-        stream.codec_context.thread_count = DECODER_THREADS
         decoded = None  # the frames of the current run, from its seek on
         landed_ts = run_end_ts = 0.0  # where the current run's seek landed, and its last decoded frame
         for query in sorted(set(timestamps)):

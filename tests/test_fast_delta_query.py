@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pyarrow as pa
 import pytest
 import torch
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
@@ -125,6 +126,47 @@ def test_another_transform_is_queried_as_lerobot_does(two_embodiment_dataset, st
     for dataset in (stock, fast):
         dataset.hf_dataset.set_transform(hf_transform_to_torch)
     _assert_same_items(stock, fast)
+
+
+NUMERIC_COLUMNS = {
+    "float32": pa.array([0.1, -2.5, 3e-8], pa.float32()),
+    "float64": pa.array([0.1, -2.5, 1e-300]),  # converted to float32 by torch.tensor, rounding as it does
+    "int32": pa.array([1, -7, 2**31 - 1], pa.int32()),
+    "uint8": pa.array([0, 7, 255], pa.uint8()),
+    "bool": pa.array([True, False, True]),
+    "fixed_size_list_float32": pa.array([[0.1, 0.2], [0.3, 0.4], [-1.0, 2.0]], pa.list_(pa.float32(), 2)),
+    "fixed_size_list_float64": pa.array([[0.1, 0.2], [0.3, 0.4], [-1.0, 2.0]], pa.list_(pa.float64(), 2)),
+    "fixed_size_list_int16": pa.array([[1, 2], [3, 4], [5, -6]], pa.list_(pa.int16(), 2)),
+    "two_chunks_with_an_offset": pa.chunked_array(
+        [
+            pa.array([[9.0], [0.5]], pa.list_(pa.float32(), 1)).slice(1),
+            pa.array([[1.5], [2.5]], pa.list_(pa.float32(), 1)),
+        ]
+    ),
+}
+OTHER_COLUMNS = {
+    "string": pa.array(["a", "b"]),
+    "variable_length_list": pa.array([[0.1], [0.2, 0.3]], pa.list_(pa.float32())),
+    "null_row": pa.array([1.0, None], pa.float32()),
+    "null_value": pa.array([[1.0], [None]], pa.list_(pa.float32(), 1)),
+    "nested_list": pa.array([[[1.0]], [[2.0]]], pa.list_(pa.list_(pa.float32(), 1), 1)),
+    "uint64": pa.array([1, 2], pa.uint64()),
+}
+
+
+@pytest.mark.parametrize("name", NUMERIC_COLUMNS)
+def test_numeric_rows_equal_the_transforms_rows(name):
+    """Read from arrow's buffers, the rows are what LeRobot's transform makes of their Python values, stacked."""
+    table = pa.table({"x": NUMERIC_COLUMNS[name]})
+    expected = torch.stack(hf_transform_to_torch({"x": table.column("x").to_pylist()})["x"])
+    rows = fast_delta_query.numeric_rows(table, "x")
+    assert rows.dtype == expected.dtype and rows.shape == expected.shape
+    assert torch.equal(rows, expected)
+
+
+@pytest.mark.parametrize("name", OTHER_COLUMNS)
+def test_other_columns_keep_the_transforms_path(name):
+    assert fast_delta_query.numeric_rows(pa.table({"x": OTHER_COLUMNS[name]}), "x") is None
 
 
 def test_spawned_worker_unpickles_the_column_view_reader(two_embodiment_dataset, stock_reader_first):

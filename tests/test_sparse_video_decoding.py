@@ -29,6 +29,26 @@ FRAMES = 60
 TOLERANCE_S = 1e-4  # LeRobot's default tolerance
 
 
+@pytest.fixture(autouse=True)
+def no_open_containers():
+    """Every test opens its own containers: one kept open by an earlier test would hide what a test counts."""
+    sparse_video_decoding.close_open_containers()
+    yield
+    sparse_video_decoding.close_open_containers()
+
+
+def _encode_grey_video(tmp_path: Path, name: str, shade_step: int, gop: int = 2) -> Path:
+    """A 32x32 AV1 video of ``FRAMES`` flat frames, frame ``i`` of grey level ``shade_step * i``."""
+    folder = tmp_path / f"{name}_frames"
+    folder.mkdir()
+    for index in range(FRAMES):
+        image = np.full((32, 32, 3), shade_step * index, dtype=np.uint8)
+        Image.fromarray(image).save(folder / f"frame-{index:06d}.png")
+    path = tmp_path / f"{name}.mp4"
+    encode_video_frames(folder, path, FPS, VideoEncoderConfig(vcodec="libsvtav1", g=gop))
+    return path
+
+
 @pytest.fixture
 def stock_decoder_first():
     """Tests start with LeRobot's decoding and leave the package's installation as they found it."""
@@ -240,13 +260,8 @@ class _CountingContainer:
 def test_far_apart_timestamps_decode_few_frames_and_convert_only_the_returned_ones(monkeypatch, tmp_path):
     """Keyframes every 12 frames, three timestamps 25 frames apart: LeRobot decodes and converts every frame from the
     first to the last, the sparse decoder one run of at most a GOP per timestamp and converts three frames."""
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for index in range(FRAMES):
-        Image.fromarray(np.full((32, 32, 3), 3 * index, dtype=np.uint8)).save(folder / f"frame-{index:06d}.png")
-    path = tmp_path / "video.mp4"
     gop = 12
-    encode_video_frames(folder, path, FPS, VideoEncoderConfig(vcodec="libsvtav1", g=gop))
+    path = _encode_grey_video(tmp_path, "video", shade_step=3, gop=gop)
     counts = {"decoded": 0, "converted": 0}
     real_open = av.open
     monkeypatch.setattr(av, "open", lambda *args, **kwargs: _CountingContainer(real_open(*args, **kwargs), counts))
@@ -263,3 +278,118 @@ def test_far_apart_timestamps_decode_few_frames_and_convert_only_the_returned_on
     assert stock == {"decoded": 56, "converted": 56}  # frames 0 (the keyframe before the first) to 55
     assert sparse["converted"] == len(timestamps)
     assert sparse["decoded"] <= len(timestamps) * gop
+
+
+def _count_opens(monkeypatch) -> list[str]:
+    opened, real_open = [], av.open
+
+    def open_and_count(path, *args, **kwargs):
+        opened.append(path)
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(av, "open", open_and_count)
+    return opened
+
+
+def test_a_container_is_opened_once_and_decodes_every_query_as_lerobot_does(video: Path, monkeypatch):
+    expected = [_outcome(decode_video_frames_pyav, video, ts, tolerance_s, True) for ts, tolerance_s in _query_sets()]
+    opened = _count_opens(monkeypatch)
+    fallbacks = []  # open-GOP seeks that hand the call to LeRobot's decoder, which opens the file itself
+    monkeypatch.setattr(
+        sparse_video_decoding,
+        "decode_video_frames_pyav",
+        lambda *args, **kwargs: fallbacks.append(args) or decode_video_frames_pyav(*args, **kwargs),
+    )
+    for (timestamps, tolerance_s), frames in zip(_query_sets(), expected, strict=True):
+        outcome = _outcome(decode_video_frames_pyav_sparse, video, timestamps, tolerance_s, True)
+        if isinstance(frames, torch.Tensor):
+            assert torch.equal(outcome, frames), timestamps
+    assert len(opened) == 1 + len(fallbacks) < len(expected)
+
+
+def test_a_rewritten_video_is_opened_again(monkeypatch, tmp_path):
+    """A file written again at the same path (a dataset re-recorded) is decoded from its new content."""
+    first = _encode_grey_video(tmp_path, "first", shade_step=1)
+    second = _encode_grey_video(tmp_path, "second", shade_step=4)
+    path = tmp_path / "video.mp4"
+    path.write_bytes(first.read_bytes())
+    timestamps = [10 / FPS, 20 / FPS]
+    before = decode_video_frames_pyav_sparse(path, timestamps, TOLERANCE_S, return_uint8=True)
+    path.write_bytes(second.read_bytes())
+    after = decode_video_frames_pyav_sparse(path, timestamps, TOLERANCE_S, return_uint8=True)
+    assert torch.equal(after, decode_video_frames_pyav(second, timestamps, TOLERANCE_S, return_uint8=True))
+    assert not torch.equal(after, before)
+
+
+def test_only_the_latest_containers_stay_open(monkeypatch, tmp_path):
+    source = _encode_grey_video(tmp_path, "source", shade_step=2)
+    copies = [tmp_path / f"copy{index}.mp4" for index in range(3)]
+    for copy in copies:
+        copy.write_bytes(source.read_bytes())
+    monkeypatch.setattr(sparse_video_decoding, "OPEN_CONTAINERS", 2)
+    opened = _count_opens(monkeypatch)
+    for copy in [*copies, copies[2], copies[0]]:
+        decode_video_frames_pyav_sparse(copy, [0.0], TOLERANCE_S)
+    # copy0 was pushed out by copy2 and is opened again; copy2 was still open
+    assert opened == [str(copies[0]), str(copies[1]), str(copies[2]), str(copies[0])]
+    assert [key[0] for key in sparse_video_decoding._open_containers.containers] == [str(copies[2]), str(copies[0])]
+
+
+def test_a_container_whose_decoding_raised_is_not_kept(monkeypatch, tmp_path):
+    path = _encode_grey_video(tmp_path, "video", shade_step=2)
+    real_open = av.open
+
+    closed = []
+
+    class Broken(RuntimeError):
+        pass
+
+    class BrokenContainer:
+        """A container whose seek fails (a damaged file) and that records its closing."""
+
+        def __init__(self, container) -> None:
+            self._container = container
+
+        def __getattr__(self, name: str):
+            return getattr(self._container, name)
+
+        def seek(self, *args, **kwargs):
+            raise Broken
+
+        def close(self) -> None:
+            closed.append(self)
+            self._container.close()
+
+    monkeypatch.setattr(av, "open", lambda *args, **kwargs: BrokenContainer(real_open(*args, **kwargs)))
+    with pytest.raises(Broken):
+        decode_video_frames_pyav_sparse(path, [0.0], TOLERANCE_S)
+    assert len(closed) == 1 and not sparse_video_decoding._open_containers.containers
+    monkeypatch.setattr(av, "open", real_open)
+    frames = decode_video_frames_pyav_sparse(path, [1 / FPS], TOLERANCE_S, return_uint8=True)
+    assert torch.equal(frames, decode_video_frames_pyav(path, [1 / FPS], TOLERANCE_S, return_uint8=True))
+
+
+def _decode_in_forked_child(path: Path, timestamps: list[float], results) -> None:
+    inherited = len(sparse_video_decoding._open_containers.containers)
+    frames = decode_video_frames_pyav_sparse(path, timestamps, TOLERANCE_S, return_uint8=True)
+    results.put((inherited, frames.numpy()))
+
+
+def test_a_forked_child_opens_its_own_containers(tmp_path):
+    """A forked DataLoader worker must not read through the parent's open files, whose offsets the two share."""
+    import multiprocessing
+
+    path = _encode_grey_video(tmp_path, "video", shade_step=3)
+    timestamps = [30 / FPS]
+    decode_video_frames_pyav_sparse(path, [0.0], TOLERANCE_S)
+    assert len(sparse_video_decoding._open_containers.containers) == 1
+    context = multiprocessing.get_context("fork")
+    results = context.Queue()
+    child = context.Process(target=_decode_in_forked_child, args=(path, timestamps, results))
+    child.start()
+    inherited, frames = results.get(timeout=60)
+    child.join(timeout=60)
+    assert child.exitcode == 0 and inherited == 0
+    expected = decode_video_frames_pyav(path, timestamps, TOLERANCE_S, return_uint8=True)
+    assert torch.equal(torch.from_numpy(frames), expected)
+    assert torch.equal(decode_video_frames_pyav_sparse(path, timestamps, TOLERANCE_S, return_uint8=True), expected)
