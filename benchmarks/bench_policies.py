@@ -15,6 +15,7 @@ Prints a table and optionally writes JSON.
     .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus --compare-action-frames  # chunk-relative
     .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus,mxt --compare-dream-sampling  # one offset
     .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus,mxt --compare-compiled  # compile_model=true
+    .venv/bin/python benchmarks/bench_policies.py --policies mxt_plus,act --compare-bf16  # use_amp=true
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ VARIANTS = {
     "chunk_relative": {"action_frame": "chunk_relative"},
     "one_dream_offset": {"dream_offset_sampling": "one"},
     "compiled": {"compile_model": True},
+    # lerobot-train's --policy.use_amp=true: accelerate's bf16 autocast on CPU (torch's CPU autocast dtype), as
+    # lerobot-eval's torch.autocast; oneDNN runs bf16 convolutions and matmuls on AMX where the CPU has it.
+    "bf16_autocast": {"use_amp": True},
 }
 
 
@@ -132,7 +136,8 @@ class _Bench:
 
         self.policy.train()
         start = time.perf_counter()
-        loss, _ = self.policy.forward(next(self._cycle))
+        with self._autocast():
+            loss, _ = self.policy.forward(next(self._cycle))
         self.optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip_norm)
@@ -141,6 +146,15 @@ class _Bench:
             self.policy.update()
         if timed:
             self.step_times.append(time.perf_counter() - start)
+
+    def _autocast(self):
+        """CPU autocast in torch's CPU dtype (bf16) where the config asks for AMP, as lerobot-train and lerobot-eval
+        run it; otherwise nothing."""
+        import contextlib
+
+        import torch
+
+        return torch.autocast("cpu") if self.policy.config.use_amp else contextlib.nullcontext()
 
     def infer(self, chunks: int = 1, timed: bool = True) -> None:
         """``chunks`` action chunks in a row for one lerobot-eval style observation, as an eval loop asks for them
@@ -152,7 +166,7 @@ class _Bench:
         if self.inference_threads:
             torch.set_num_threads(self.inference_threads)
         try:
-            with torch.no_grad():
+            with torch.no_grad(), self._autocast():
                 for index in range(chunks):
                     start = time.perf_counter()
                     self.policy.predict_action_chunk(self.frame)
@@ -205,18 +219,21 @@ def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -
     processes on the machine hits every policy alike. ACT does one step per round, MXT+/MXT ``--round`` steps."""
     import torch
 
-    benches = [_Bench(t, root, args) for t in policy_types]
-    if args.compare_action_masks:
-        benches += [_Bench(t, root, args, current_frame_mask=True) for t in policy_types if t != "act"]
-    compared = (
-        (args.compare_action_heads, "flow", ("mxt_plus", "mxt")),
-        (args.compare_action_frames, "chunk_relative", ("mxt_plus", "mxt")),
-        (args.compare_dream_sampling, "one_dream_offset", ("mxt_plus",)),
-        (args.compare_compiled, "compiled", ("mxt_plus", "mxt")),
-    )
-    for flag, variant, types in compared:
-        if flag:
-            benches += [_Bench(t, root, args, variant=variant) for t in policy_types if t in types]
+    if args.bf16_only:  # a process of its own: bf16 steps slowed the fp32 steps that alternated with them 1.5-1.8x
+        benches = [_Bench(t, root, args, variant="bf16_autocast") for t in policy_types]
+    else:
+        benches = [_Bench(t, root, args) for t in policy_types]
+        if args.compare_action_masks:
+            benches += [_Bench(t, root, args, current_frame_mask=True) for t in policy_types if t != "act"]
+        compared = (
+            (args.compare_action_heads, "flow", ("mxt_plus", "mxt")),
+            (args.compare_action_frames, "chunk_relative", ("mxt_plus", "mxt")),
+            (args.compare_dream_sampling, "one_dream_offset", ("mxt_plus",)),
+            (args.compare_compiled, "compiled", ("mxt_plus", "mxt")),
+        )
+        for flag, variant, types in compared:
+            if flag:
+                benches += [_Bench(t, root, args, variant=variant) for t in policy_types if t in types]
     warmup_s = {}
     for bench in benches:
         # A compiled policy compiles for each new embodiment grouping: warm it up on every preloaded batch.
@@ -331,12 +348,19 @@ def main(argv: list[str] | None = None) -> None:
         help="also time MXT+/MXT under torch.compile (compile_model=true; compiling takes minutes)",
     )
     parser.add_argument(
+        "--compare-bf16",
+        action="store_true",
+        help="also time every policy under bf16 CPU autocast (use_amp=true, as lerobot-train runs it), in a process "
+        "of its own after the others",
+    )
+    parser.add_argument(
         "--inference-threads", type=int, default=0, help="torch threads of the latency measurement (0: the process's)"
     )
     parser.add_argument("--root", type=Path, help="an existing dataset written for this benchmark (else a temp one)")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--interleave", help=argparse.SUPPRESS)
+    parser.add_argument("--bf16-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
@@ -353,6 +377,8 @@ def main(argv: list[str] | None = None) -> None:
         forwarded = [a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("--root")]
         results = [_run_worker(root, forwarded, "--worker", policy_type) for policy_type in args.policies.split(",")]
         timings = _run_worker(root, forwarded, "--interleave", args.policies)
+        if args.compare_bf16:
+            timings |= _run_worker(root, forwarded, "--interleave", args.policies, "--bf16-only")
     for result in results:
         result.update(timings[result["policy"]])
         if f"{result['policy']}/current_frame_mask" in timings:
