@@ -1,10 +1,8 @@
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,7 +18,6 @@ from lerobot_egox.validation import validate_dataset
 
 VIDEO_FILE = f"videos/{layout.IMAGE_KEY}/chunk-000/file-000.mp4"
 STARTUP_TIMEOUT_S = 120  # importing torch and LeRobot in a fresh interpreter on a loaded 2-core machine
-INTERRUPT_ATTEMPTS = 20  # merges started to catch one with the interrupt inside its staging step
 
 
 @pytest.fixture(scope="module")
@@ -104,24 +101,35 @@ def test_an_existing_out_or_an_unwritable_parent_is_one_line(inputs, tmp_path, c
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "m"] and not any((tmp_path / "m").iterdir())
 
 
+# egox-merge whose LeRobot aggregation is followed by a Ctrl-C of its own, while the merged dataset is complete in
+# its staging directory and not yet published: the interruption lands there on every run, however loaded the machine.
+INTERRUPTED_MERGE = """
+import os, signal, sys
+from pathlib import Path
+from lerobot.datasets import aggregate
+from lerobot_egox.scripts.merge import main
+
+aggregate_datasets = aggregate.aggregate_datasets
+
+def aggregate_then_ctrl_c(*args, aggr_root, **kwargs):
+    aggregate_datasets(*args, aggr_root=aggr_root, **kwargs)
+    print("staged:", Path(aggr_root).is_dir() and any(Path(aggr_root).iterdir()), file=sys.stderr, flush=True)
+    os.kill(os.getpid(), signal.SIGINT)
+
+aggregate.aggregate_datasets = aggregate_then_ctrl_c
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def test_an_interrupted_merge_leaves_nothing(inputs, tmp_path):
     out = tmp_path / "m"
     env = dict(
         os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])
     )
-    command = [sys.executable, "-m", "lerobot_egox.scripts.merge", "--roots", *map(str, inputs), "--out", str(out)]
-    for _ in range(INTERRUPT_ATTEMPTS):
-        merge = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while not list(tmp_path.glob(".m.partial-*")) and merge.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.0005)
-        assert merge.poll() is None, "the merge ended before its staging directory was seen"
-        merge.send_signal(signal.SIGINT)
-        _, err = merge.communicate(timeout=STARTUP_TIMEOUT_S)
-        if merge.returncode != 0:
-            break
-        # The merge published before the signal arrived (the staging window is short): try again.
-        shutil.rmtree(out)
+    command = [sys.executable, "-c", INTERRUPTED_MERGE, "--roots", *map(str, inputs), "--out", str(out)]
+    merge = subprocess.run(command, env=env, capture_output=True, text=True, timeout=STARTUP_TIMEOUT_S)
+    err = merge.stderr
+    assert "staged: True" in err, err
     assert merge.returncode == EXIT_INTERRUPTED, err
     assert err.strip().splitlines()[-1] == f"egox-merge: interrupted; nothing was written to {out}"
     assert "Traceback" not in err
