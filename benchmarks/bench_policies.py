@@ -21,6 +21,7 @@ Prints a table and optionally writes JSON.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import os
@@ -150,8 +151,6 @@ class _Bench:
     def _autocast(self):
         """CPU autocast in torch's CPU dtype (bf16) where the config asks for AMP, as lerobot-train and lerobot-eval
         run it; otherwise nothing."""
-        import contextlib
-
         import torch
 
         return torch.autocast("cpu") if self.policy.config.use_amp else contextlib.nullcontext()

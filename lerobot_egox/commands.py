@@ -31,24 +31,32 @@ def cpu_train_env(policy_type: str) -> dict[str, str]:
 def _run_to_the_end(command: Sequence[str], **popen_options) -> int:
     """Run ``command`` and return its exit status; the child is killed when this process leaves early.
 
-    ``subprocess.run`` kills its child on any exception, but only once ``Popen`` has returned: a SIGTERM whose
-    Python handler raises (``egox-experiment``'s, which ends the run) while the child is being forked and exec'd
-    would leave the child running. So a Python SIGTERM handler is held back until the child exists, then run.
+    A Python SIGTERM handler that raises (``egox-experiment``'s, which ends the run) must not fire between the fork
+    and the point where the child is guarded by the kill below: ``subprocess.run`` only kills a child once ``Popen``
+    has returned, so a SIGTERM while the child is forked and exec'd would leave it running. The handler is held back
+    (a SIGTERM only recorded) until the guard is in place, then put back and run for every SIGTERM held; also when
+    ``Popen`` fails.
     """
     held: list[int] = []
     handler = signal.getsignal(signal.SIGTERM)
     hold = callable(handler) and threading.current_thread() is threading.main_thread()
+
+    def release() -> None:
+        if hold:
+            signal.signal(signal.SIGTERM, handler)
+            for signum in held:
+                handler(signum, None)
+
     if hold:
         signal.signal(signal.SIGTERM, lambda signum, frame: held.append(signum))
     try:
         process = subprocess.Popen(command, **popen_options)
-    finally:
-        if hold:
-            signal.signal(signal.SIGTERM, handler)
+    except BaseException:
+        release()
+        raise
     with process:
         try:
-            for signum in held:
-                handler(signum, None)
+            release()
             return process.wait()
         except BaseException:
             process.kill()

@@ -39,7 +39,6 @@ from typing import Any
 import datasets
 import pyarrow as pa
 import torch
-from datasets.formatting import query_table
 from lerobot.datasets import lerobot_dataset
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.io_utils import hf_transform_to_torch
@@ -66,21 +65,27 @@ def _transform_dtype(value_type: pa.DataType) -> torch.dtype | None:
     return None
 
 
+def _numeric_value_type(column_type: pa.DataType) -> pa.DataType | None:
+    """The value type of a column of numbers or of fixed-size lists of them, ``None`` for any other column."""
+    if pa.types.is_fixed_size_list(column_type):
+        column_type = column_type.value_type
+    return column_type if _transform_dtype(column_type) is not None else None
+
+
 def numeric_rows(table: pa.Table, key: str) -> torch.Tensor | None:
     """Column ``key`` of ``table`` as one tensor, row by row what ``hf_transform_to_torch`` makes of each row
     (``torch.tensor`` of its Python value: floats in torch's default dtype, integers as int64), stacked; read from
     arrow's buffers instead of through Python lists. ``None`` for any column but null-free numbers or fixed-size
     lists of them (strings, nested or variable-length lists), which keep the transform's path."""
-    column = table.column(key).combine_chunks()
-    width = None
-    if pa.types.is_fixed_size_list(column.type):
-        width = column.type.list_size
-        values = column.flatten()
-    else:
-        values = column
-    dtype = _transform_dtype(values.type)
-    if dtype is None or column.null_count or values.null_count:
+    value_type = _numeric_value_type(table.schema.field(key).type)
+    if value_type is None:
         return None
+    column = table.column(key).combine_chunks()
+    width = column.type.list_size if pa.types.is_fixed_size_list(column.type) else None
+    values = column if width is None else column.flatten()
+    if column.null_count or values.null_count:
+        return None
+    dtype = _transform_dtype(value_type)
     array = values.to_numpy(zero_copy_only=False)
     if width is not None:
         array = array.reshape(len(column), width)
@@ -100,17 +105,19 @@ class ColumnViewDatasetReader(DatasetReader):
         fmt = self.hf_dataset.format
         return fmt["type"] == "custom" and fmt["format_kwargs"].get("transform") is hf_transform_to_torch
 
-    def _column_view(self, key: str) -> datasets.Dataset:
-        """A cached ``select_columns(key)`` view of ``hf_dataset``, rebuilt when the table or its format changes."""
+    def _column_view(self, key: str, arrow: bool = False) -> datasets.Dataset:
+        """A cached ``select_columns(key)`` view of ``hf_dataset`` (with ``arrow``, formatted as arrow tables), rebuilt
+        when the table or its format changes."""
         source, fmt = self.hf_dataset, self.hf_dataset.format
         cached = self.__dict__.get("_column_views")
         if cached is None or cached[0] is not source or cached[1] != fmt:
             cached = (source, fmt, {})
             self._column_views = cached
         views = cached[2]
-        if key not in views:
-            views[key] = source.select_columns(key)
-        return views[key]
+        if (key, arrow) not in views:
+            view = source.select_columns(key)
+            views[key, arrow] = view.with_format("arrow") if arrow else view
+        return views[key, arrow]
 
     def _relative(self, indices: list[int]) -> list[int]:
         if self._absolute_to_relative_idx is None:
@@ -119,9 +126,11 @@ class ColumnViewDatasetReader(DatasetReader):
 
     def _query_column(self, key: str, indices: list[int]) -> torch.Tensor:
         """Rows ``indices`` (absolute) of column ``key``, stacked as LeRobot's query stacks them."""
-        view, relative = self._column_view(key), self._relative(indices)
-        rows = numeric_rows(query_table(view.data, relative, indices=view._indices), key)
-        return torch.stack(view[relative][key]) if rows is None else rows
+        relative = self._relative(indices)
+        rows = None
+        if _numeric_value_type(self.hf_dataset.data.schema.field(key).type) is not None:
+            rows = numeric_rows(self._column_view(key, arrow=True)[relative], key)
+        return torch.stack(self._column_view(key)[relative][key]) if rows is None else rows
 
     def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
         if not self._column_views_valid():

@@ -15,6 +15,10 @@ equals, the same error type on a tolerance violation) picks the same frames. Onl
 RGB, and the decoder runs on one thread (``DECODER_THREADS``; decoding is deterministic, so the pixels are the same).
 A later seek that lands past its timestamp (an open-GOP keyframe, as x265 writes them, whose leading frames a decoder
 drops after a seek) would miss the frame before it; the call is then decoded by LeRobot's function instead.
+The process keeps the last few containers it opened (``OPEN_CONTAINERS``) and reuses one while its file is
+unchanged (same inode, size and modification time; a file rewritten in place at the same size within the file
+system's timestamp resolution would not be noticed). Every call seeks before it decodes, so a reused container
+decodes as a fresh one does.
 
 ``install()`` (called when ``lerobot_egox`` is imported) makes LeRobot's dataset reader
 (``lerobot.datasets.dataset_reader``, which ``LeRobotDataset[i]`` uses) call :func:`decode_video_frames_sparse`,
@@ -59,32 +63,56 @@ PYAV_BACKEND = "pyav"
 # took 0.8 to 1.3 ms per item on one thread against 1.9 to 2.7 ms by default (idle), and 1.3 to 2.1 ms against 8.4
 # to 9.1 ms while training ran on the cores. Workers decode in parallel with each other instead.
 DECODER_THREADS = 1
-# Open containers kept per thread: opening one (probing the file, setting up its decoder) took about as long as
+# Open containers kept per process: opening one (probing the file, setting up its decoder) took about as long as
 # decoding three 96x96 frames (1.0 to 1.3 ms per item on 2 cores). A LeRobot v3 dataset keeps many episodes in one
 # file per camera, so a few cover most items.
 OPEN_CONTAINERS = 8
 
 
-class _OpenContainers(threading.local):
-    """The last :data:`OPEN_CONTAINERS` video containers this thread opened, by path and file identity."""
+class _OpenContainers:
+    """The last :data:`OPEN_CONTAINERS` video containers this process opened, by path and file identity. A call
+    checks a container out (no other thread can use it meanwhile; a second call on the same file opens its own) and
+    back in when done. Process-wide, because LeRobot decodes several cameras in threads it starts for each item."""
 
     def __init__(self) -> None:
-        self.containers: collections.OrderedDict[tuple, av.container.InputContainer] = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self._containers: collections.OrderedDict[tuple, av.container.InputContainer] = collections.OrderedDict()
+
+    def opened_keys(self) -> list[tuple]:
+        with self._lock:
+            return list(self._containers)
+
+    def check_out(self, key: tuple) -> av.container.InputContainer | None:
+        with self._lock:
+            return self._containers.pop(key, None)
+
+    def check_in(self, key: tuple, container: av.container.InputContainer) -> None:
+        with self._lock:
+            pushed_out = [self._containers.pop(key)] if key in self._containers else []
+            self._containers[key] = container
+            while len(self._containers) > OPEN_CONTAINERS:
+                pushed_out.append(self._containers.popitem(last=False)[1])
+        for old in pushed_out:
+            old.close()
+
+    def close_all(self) -> None:
+        with self._lock:
+            containers, self._containers = list(self._containers.values()), collections.OrderedDict()
+        for container in containers:
+            container.close()
 
 
 _open_containers = _OpenContainers()
 
 
 def close_open_containers() -> None:
-    """Close the video containers this thread keeps open (they are also closed as newer ones push them out)."""
-    containers = _open_containers.containers
-    while containers:
-        containers.popitem()[1].close()
+    """Close the video containers this process keeps open (they are also closed as newer ones push them out)."""
+    _open_containers.close_all()
 
 
 def _forget_inherited_containers() -> None:
-    """In a forked child, drop (without closing: the parent still reads them) the parent's containers, whose file
-    offsets a child's reads would move under the parent."""
+    """In a forked child, start without the parent's containers (whose file offsets a child's reads would move
+    under the parent; freeing them closes only the child's copies of their files) and with a fresh lock."""
     global _open_containers
     _open_containers = _OpenContainers()
 
@@ -94,22 +122,21 @@ os.register_at_fork(after_in_child=_forget_inherited_containers)
 
 @contextlib.contextmanager
 def _video_container(video_path: str) -> Iterator[av.container.InputContainer]:
-    """An open container of ``video_path``, reused while the file is unchanged; one that raised is closed."""
+    """An open container of ``video_path``, reused while the file is unchanged (same inode, size and modification
+    time); one that raised is closed."""
     stat = os.stat(video_path)
     key = (video_path, stat.st_ino, stat.st_size, stat.st_mtime_ns)
-    containers = _open_containers.containers
-    container = containers.pop(key, None)
-    if container is None:
-        container = av.open(video_path)
-        container.streams.video[0].codec_context.thread_count = DECODER_THREADS
+    container = _open_containers.check_out(key)
     try:
+        if container is None:
+            container = av.open(video_path)
+            container.streams.video[0].codec_context.thread_count = DECODER_THREADS
         yield container
     except BaseException:
-        container.close()
+        if container is not None:
+            container.close()
         raise
-    containers[key] = container
-    while len(containers) > OPEN_CONTAINERS:
-        containers.popitem(last=False)[1].close()
+    _open_containers.check_in(key, container)
 
 
 def decode_video_frames_pyav_sparse(

@@ -97,6 +97,18 @@ def test_items_equal_lerobot_on_an_episode_subset(two_embodiment_dataset, stock_
     _assert_same_items(stock, fast)
 
 
+def test_items_equal_lerobot_on_a_table_with_an_indices_mapping(two_embodiment_dataset, stock_reader_first):
+    """A table whose rows go through an indices mapping (``select``, ``shuffle``): here reversed, so a query that
+    read the underlying rows directly would get other frames than LeRobot's."""
+    delta_timestamps = _delta_timestamps("mxt_plus", two_embodiment_dataset)
+    stock, fast = _datasets(two_embodiment_dataset, delta_timestamps=delta_timestamps, return_uint8=True)
+    for dataset in (stock, fast):
+        table = dataset.reader.hf_dataset
+        dataset.reader.hf_dataset = table.select(range(len(table) - 1, -1, -1))
+        assert dataset.reader.hf_dataset._indices is not None
+    _assert_same_items(stock, fast)
+
+
 def test_items_equal_lerobot_on_image_dataset(image_dataset, stock_reader_first):
     delta_timestamps = _delta_timestamps("mxt_plus", image_dataset)
     stock, fast = _datasets(image_dataset, delta_timestamps=delta_timestamps)

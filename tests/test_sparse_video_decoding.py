@@ -304,6 +304,8 @@ def test_a_container_is_opened_once_and_decodes_every_query_as_lerobot_does(vide
         outcome = _outcome(decode_video_frames_pyav_sparse, video, timestamps, tolerance_s, True)
         if isinstance(frames, torch.Tensor):
             assert torch.equal(outcome, frames), timestamps
+        else:
+            assert outcome == frames, timestamps  # the same error type
     assert len(opened) == 1 + len(fallbacks) < len(expected)
 
 
@@ -332,7 +334,7 @@ def test_only_the_latest_containers_stay_open(monkeypatch, tmp_path):
         decode_video_frames_pyav_sparse(copy, [0.0], TOLERANCE_S)
     # copy0 was pushed out by copy2 and is opened again; copy2 was still open
     assert opened == [str(copies[0]), str(copies[1]), str(copies[2]), str(copies[0])]
-    assert [key[0] for key in sparse_video_decoding._open_containers.containers] == [str(copies[2]), str(copies[0])]
+    assert [key[0] for key in sparse_video_decoding._open_containers.opened_keys()] == [str(copies[2]), str(copies[0])]
 
 
 def test_a_container_whose_decoding_raised_is_not_kept(monkeypatch, tmp_path):
@@ -363,14 +365,14 @@ def test_a_container_whose_decoding_raised_is_not_kept(monkeypatch, tmp_path):
     monkeypatch.setattr(av, "open", lambda *args, **kwargs: BrokenContainer(real_open(*args, **kwargs)))
     with pytest.raises(Broken):
         decode_video_frames_pyav_sparse(path, [0.0], TOLERANCE_S)
-    assert len(closed) == 1 and not sparse_video_decoding._open_containers.containers
+    assert len(closed) == 1 and not sparse_video_decoding._open_containers.opened_keys()
     monkeypatch.setattr(av, "open", real_open)
     frames = decode_video_frames_pyav_sparse(path, [1 / FPS], TOLERANCE_S, return_uint8=True)
     assert torch.equal(frames, decode_video_frames_pyav(path, [1 / FPS], TOLERANCE_S, return_uint8=True))
 
 
 def _decode_in_forked_child(path: Path, timestamps: list[float], results) -> None:
-    inherited = len(sparse_video_decoding._open_containers.containers)
+    inherited = len(sparse_video_decoding._open_containers.opened_keys())
     frames = decode_video_frames_pyav_sparse(path, timestamps, TOLERANCE_S, return_uint8=True)
     results.put((inherited, frames.numpy()))
 
@@ -382,7 +384,7 @@ def test_a_forked_child_opens_its_own_containers(tmp_path):
     path = _encode_grey_video(tmp_path, "video", shade_step=3)
     timestamps = [30 / FPS]
     decode_video_frames_pyav_sparse(path, [0.0], TOLERANCE_S)
-    assert len(sparse_video_decoding._open_containers.containers) == 1
+    assert len(sparse_video_decoding._open_containers.opened_keys()) == 1
     context = multiprocessing.get_context("fork")
     results = context.Queue()
     child = context.Process(target=_decode_in_forked_child, args=(path, timestamps, results))
@@ -393,3 +395,16 @@ def test_a_forked_child_opens_its_own_containers(tmp_path):
     expected = decode_video_frames_pyav(path, timestamps, TOLERANCE_S, return_uint8=True)
     assert torch.equal(torch.from_numpy(frames), expected)
     assert torch.equal(decode_video_frames_pyav_sparse(path, timestamps, TOLERANCE_S, return_uint8=True), expected)
+
+
+def test_threads_decoding_one_video_at_once_each_get_lerobots_frames(tmp_path):
+    """LeRobot decodes several cameras in threads: a container is never used by two threads at once."""
+    import concurrent.futures
+
+    path = _encode_grey_video(tmp_path, "video", shade_step=3)
+    queries = [[index / FPS, (index + 5) / FPS] for index in range(0, 50, 2)]
+    expected = [decode_video_frames_pyav(path, q, TOLERANCE_S, return_uint8=True) for q in queries]
+    with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
+        decoded = list(pool.map(lambda q: decode_video_frames_pyav_sparse(path, q, TOLERANCE_S, True), queries * 4))
+    assert all(torch.equal(frames, expected[i % len(queries)]) for i, frames in enumerate(decoded))
+    assert len(sparse_video_decoding._open_containers.opened_keys()) == 1  # the copies checked in together: one kept

@@ -47,7 +47,7 @@ def run_folder_lock(root: Path) -> Iterator[None]:
     for an interrupted one, or empty the folder of a stage that is still running.
 
     While it is held, SIGTERM ends this process through Python's exit path (in the main thread), so the running
-    stage's tool is killed (``subprocess.run`` kills its child on the way out) before the lock is released."""
+    stage's tool is killed (``commands.run_command`` kills its child on the way out) before the lock is released."""
     root.mkdir(parents=True, exist_ok=True)
     with open(root / LOCK_NAME, "w") as handle:
         try:
