@@ -75,7 +75,7 @@ def copy_loss(policy, batch) -> float:
         copied = policy._dream_targets(name, present, rows)
         per_offset = policy._latent_loss(copied, policy._dream_targets(name, batch, rows))
         per_sample = (per_offset * valid).sum(1) / valid.sum(1).clamp_min(1.0)
-        weight = policy.mixture_weights.get(name, 1.0) * policy.config.embodiment_loss_weights.get(name, 1.0)
+        weight = policy.embodiment_weight(name)
         has_offset = valid.sum(1) > 0
         total += float(weight * per_sample[has_offset].sum())
         weights += weight * float(has_offset.sum())

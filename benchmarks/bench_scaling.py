@@ -195,7 +195,8 @@ def _train(
         return json.loads(record_path.read_text())
     _losses_path(out).unlink(missing_ok=True)  # losses of an earlier attempt's checkpoints
     start = time.monotonic()
-    if (out / CHECKPOINT / "train_config.json").is_file():
+    resumed = (out / CHECKPOINT / "train_config.json").is_file()
+    if resumed:
         command = lerobot_resume_command(out)  # an interrupted run goes on from its last checkpoint
     else:
         shutil.rmtree(out, ignore_errors=True)  # killed before its first checkpoint: start again
@@ -213,7 +214,9 @@ def _train(
     # Checkpoint folders are named by step, zero-padded to 6 digits or those of --steps.
     checkpoints = sorted((p.name for p in (out / "checkpoints").iterdir() if p.name.isdigit()), key=int)
     record = {"episodes": episodes, "n_episodes": len(episodes), "frames": frames, "steps": args.steps}
-    record |= {"batch_size": BATCH_SIZE, "checkpoints": checkpoints, "wall_s": time.monotonic() - start}
+    # A resumed training's earlier runs are not timed: the wall time is that of the run that finished it.
+    record |= {"batch_size": BATCH_SIZE, "checkpoints": checkpoints, "resumed": resumed}
+    record["final_run_wall_s"] = time.monotonic() - start
     record_path.write_text(json.dumps(record, indent=2) + "\n")
     return record
 

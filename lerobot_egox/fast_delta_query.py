@@ -105,9 +105,9 @@ class ColumnViewDatasetReader(DatasetReader):
         fmt = self.hf_dataset.format
         return fmt["type"] == "custom" and fmt["format_kwargs"].get("transform") is hf_transform_to_torch
 
-    def _column_view(self, key: str, arrow: bool = False) -> datasets.Dataset:
-        """A cached ``select_columns(key)`` view of ``hf_dataset`` (with ``arrow``, formatted as arrow tables), rebuilt
-        when the table or its format changes."""
+    def _column_view(self, key: str, arrow: bool = False) -> datasets.Dataset | None:
+        """A cached ``select_columns(key)`` view of ``hf_dataset``, rebuilt when the table or its format changes;
+        with ``arrow``, formatted as arrow tables, and only for a numeric column (else ``None``)."""
         source, fmt = self.hf_dataset, self.hf_dataset.format
         cached = self.__dict__.get("_column_views")
         if cached is None or cached[0] is not source or cached[1] != fmt:
@@ -115,8 +115,12 @@ class ColumnViewDatasetReader(DatasetReader):
             self._column_views = cached
         views = cached[2]
         if (key, arrow) not in views:
-            view = source.select_columns(key)
-            views[key, arrow] = view.with_format("arrow") if arrow else view
+            if not arrow:
+                views[key, arrow] = source.select_columns(key)
+            elif _numeric_value_type(source.data.schema.field(key).type) is None:
+                views[key, arrow] = None
+            else:
+                views[key, arrow] = source.select_columns(key).with_format("arrow")
         return views[key, arrow]
 
     def _relative(self, indices: list[int]) -> list[int]:
@@ -126,10 +130,8 @@ class ColumnViewDatasetReader(DatasetReader):
 
     def _query_column(self, key: str, indices: list[int]) -> torch.Tensor:
         """Rows ``indices`` (absolute) of column ``key``, stacked as LeRobot's query stacks them."""
-        relative = self._relative(indices)
-        rows = None
-        if _numeric_value_type(self.hf_dataset.data.schema.field(key).type) is not None:
-            rows = numeric_rows(self._column_view(key, arrow=True)[relative], key)
+        relative, arrow_view = self._relative(indices), self._column_view(key, arrow=True)
+        rows = None if arrow_view is None else numeric_rows(arrow_view[relative], key)
         return torch.stack(self._column_view(key)[relative][key]) if rows is None else rows
 
     def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:

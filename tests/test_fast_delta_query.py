@@ -176,6 +176,25 @@ def test_numeric_rows_equal_the_transforms_rows(name):
     assert torch.equal(rows, expected)
 
 
+def test_the_reader_reads_every_numeric_delta_column_from_arrow(
+    two_embodiment_dataset, stock_reader_first, monkeypatch
+):
+    """The arrow path is the one taken: items equal to LeRobot's through the transform would hide its loss."""
+    delta_timestamps = _delta_timestamps("mxt_plus", two_embodiment_dataset)
+    _, fast = _datasets(two_embodiment_dataset, delta_timestamps=delta_timestamps)
+    read, real = [], fast_delta_query.numeric_rows
+
+    def counted(table, key):
+        rows = real(table, key)
+        read.append((key, rows is not None))
+        return rows
+
+    monkeypatch.setattr(fast_delta_query, "numeric_rows", counted)
+    fast[3]
+    asked = {key for key in delta_timestamps if key not in fast.meta.video_keys} | {"timestamp"}
+    assert {key for key, from_arrow in read if from_arrow} == asked
+
+
 @pytest.mark.parametrize("name", OTHER_COLUMNS)
 def test_other_columns_keep_the_transforms_path(name):
     assert fast_delta_query.numeric_rows(pa.table({"x": OTHER_COLUMNS[name]}), "x") is None

@@ -912,6 +912,10 @@ class MXTPlusPolicy(PreTrainedPolicy):
             weights = weight if weights is None else weights + weight
         return total / weights.clamp_min(1e-12), weights > 0
 
+    def embodiment_weight(self, name: str) -> float:
+        """The loss weight of embodiment ``name``'s samples: mixture weight times ``embodiment_loss_weights``."""
+        return self.mixture_weights.get(name, 1.0) * self.config.embodiment_loss_weights.get(name, 1.0)
+
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Training loss (Eq. 16 with the weighting of docs/mxt_plus.md): the mixture-weighted mean over samples of
         each sample's action loss (the mean over its valid action slots), plus the mixture-weighted mean over the
@@ -939,7 +943,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
         for name, rows in groups:
             group_hidden = self._take(hidden, rows)
             losses, ok = self._action_loss(name, group_hidden, batch, rows, target_valid)
-            weight = self.mixture_weights.get(name, 1.0) * self.config.embodiment_loss_weights.get(name, 1.0)
+            weight = self.embodiment_weight(name)
             group = {"action": losses, "action_ok": ok.to(losses.dtype), "weight": torch.full_like(losses, weight)}
             if self.config.dreaming and self.embodiment_modules[name].dream_expert is not None:
                 dreamt = self._dream_loss(name, group_hidden, batch, rows)
