@@ -86,13 +86,18 @@ class _Graph:
         return stage
 
 
+# The order of a target's cells: the stock ACT baseline, the costliest training on the CPU, comes last.
+CELL_ORDER: tuple[str, ...] = ("mxt_plus_scratch", "mxt_plus_pretrained", "mxt_pretrained", "act")
+
+
 def build_stages(plan: Plan) -> list[Stage]:
     """Every stage of ``plan`` in a runnable order.
 
     For each target: its id-variant demos; ``act`` and ``mxt_plus_scratch`` trained on them only;
     ``mxt_plus_pretrained`` (and, for the Fig. 4 Scoop targets, ``mxt_pretrained``) pretrained on the plan's
     embodiments, the human included, on both tasks without the held-out targets, then finetuned on them; each
-    policy evaluated in every variant.
+    policy evaluated in every variant. The order serves one cell at a time (``cells_first``), so that a run
+    stopped by ``--max_hours`` or a kill leaves whole cells behind.
     """
     highest_collect_seed = COLLECT_SEED + COLLECT_ATTEMPTS_PER_DEMO * max(plan.target_demos, plan.pretrain_demos)
     if highest_collect_seed > EVAL_SEED:
@@ -233,4 +238,32 @@ def build_stages(plan: Plan) -> list[Stage]:
         for method, policy in policies.items():
             for variant in VARIANTS:
                 evaluate(target, method, policy, variant)
-    return list(graph.stages.values())
+    return cells_first(list(graph.stages.values()), plan.targets)
+
+
+def cells_first(stages: list[Stage], targets: tuple[Target, ...]) -> list[Stage]:
+    """``stages`` reordered so that each evaluation directly follows the stages it needs that have not yet run.
+
+    Cells come target by target in the plan's order and, within a target, in ``CELL_ORDER``: a training runs
+    right before its evaluations, and a shared input (demos, the pretraining) right before its first user.
+    """
+    by_name = {stage.name: stage for stage in stages}
+    ordered: dict[str, Stage] = {}
+
+    def visit(stage: Stage) -> None:
+        if stage.name not in ordered:
+            for name in stage.inputs:
+                visit(by_name[name])
+            ordered[stage.name] = stage
+
+    rank = {method: index for index, method in enumerate(CELL_ORDER)}
+    place = {(t.embodiment, t.task): index for index, t in enumerate(targets)}
+    evals = [stage for stage in stages if stage.kind == "eval"]
+    for stage in sorted(
+        evals,
+        key=lambda s: (place[s.info["embodiment"], s.info["task"]], rank[s.info["method"]], evals.index(s)),
+    ):
+        visit(stage)
+    for stage in stages:  # stages no evaluation needs
+        visit(stage)
+    return list(ordered.values())

@@ -120,3 +120,27 @@ def test_target_parsing_names_the_choices():
         Target.parse("human:sort")
     with pytest.raises(ValueError, match="EMBODIMENT:TASK"):
         Target.parse("xarm7-scoop")
+
+
+@pytest.mark.parametrize("plan_name", sorted(PLANS))
+def test_stages_serve_one_cell_at_a_time_with_act_last_in_each_target(plan_name):
+    plan = PLANS[plan_name]
+    stages = build_stages(plan)
+    position = {stage.name: index for index, stage in enumerate(stages)}
+    assert len(position) == len(stages)
+    for stage in stages:
+        assert all(position[name] < position[stage.name] for name in stage.inputs), stage.name
+    # Each training is followed directly by its evaluations, and each evaluation by the next cell's stages.
+    for index, stage in enumerate(stages):
+        if stage.kind == "eval":
+            before = stages[index - 1]
+            assert before.name in stage.inputs or (before.kind == "eval" and before.inputs == stage.inputs)
+    order = [(s.info["embodiment"], s.info["task"], s.info["method"]) for s in stages if s.kind == "eval"]
+    targets = [(t.embodiment, t.task) for t in plan.targets]
+    assert [(e, t) for e, t, _ in order] == sorted(((e, t) for e, t, _ in order), key=targets.index)
+    for target in targets:
+        methods = list(dict.fromkeys(m for e, t, m in order if (e, t) == target))
+        assert methods[0] == "mxt_plus_scratch" and methods[-1] == "act"
+    # The first cell needs only its target's demos: no pretraining runs before the first result.
+    first_eval = next(index for index, stage in enumerate(stages) if stage.kind == "eval")
+    assert [s.kind for s in stages[:first_eval]] == ["collect", "train"]
