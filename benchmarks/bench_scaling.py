@@ -104,7 +104,8 @@ def split_episodes(n_episodes: int, val_episodes: int, fractions: Sequence[float
 
 def fit_log_law(sizes: Sequence[float], losses: Sequence[float]) -> dict:
     """Least-squares ``L = a + b ln(D)`` (scipy's ``linregress`` on ``ln D``): a, b, their standard errors, their
-    covariance, R^2 and the number of points. Refuses fewer than 3 points or fewer than 3 distinct sizes."""
+    covariance, R^2, the two-sided p-value of ``b = 0`` (Student t with n - 2 dof) and the number of points.
+    Refuses fewer than 3 points or fewer than 3 distinct sizes."""
     sizes, losses = np.asarray(sizes, dtype=float), np.asarray(losses, dtype=float)
     if len(sizes) < MIN_FIT_POINTS or len(np.unique(sizes)) < MIN_FIT_POINTS:
         raise ValueError(
@@ -123,6 +124,7 @@ def fit_log_law(sizes: Sequence[float], losses: Sequence[float]) -> dict:
         # OLS: cov(a, b) = -mean(x) var(b)
         "cov_ab": float(-x.mean() * fit.stderr**2),
         "r2": float(fit.rvalue**2),
+        "b_pvalue": float(fit.pvalue),
         "n_points": len(x),
         "dof": len(x) - 2,
         "D": DATA_SIZE,
@@ -460,7 +462,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         fit = fit_log_law([r["frames"] for r in finals], [r["loss"] for r in finals])
         note = (
             f"L = {fit['a']:.5g} (± {fit['a_se']:.2g}) {fit['b']:+.5g} (± {fit['b_se']:.2g}) ln D, "
-            f"D = {DATA_SIZE}; {fit['n_points']} points carry the fit (R² {fit['r2']:.3f}, {fit['dof']} dof)"
+            f"D = {DATA_SIZE}; {fit['n_points']} points carry the fit (R² {fit['r2']:.3f}, {fit['dof']} dof, "
+            f"p(b = 0) {fit['b_pvalue']:.2g})"
         )
         result["fit"] = fit
     except ValueError as error:

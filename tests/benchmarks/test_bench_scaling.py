@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from scipy.stats import t as student_t
 
 SCRIPT = Path(__file__).parents[2] / "benchmarks" / "bench_scaling.py"
 _spec = importlib.util.spec_from_file_location("bench_scaling", SCRIPT)
@@ -75,6 +76,11 @@ def test_fit_recovers_a_and_b_with_ordinary_least_squares_uncertainty():
     assert fit["b_se"] == pytest.approx(np.sqrt(cov[0, 0]), rel=1e-6)
     assert fit["a_se"] == pytest.approx(np.sqrt(cov[1, 1]), rel=1e-6)
     assert fit["cov_ab"] == pytest.approx(cov[0, 1], rel=1e-6)
+    # The slope's p-value is the two-sided t test of b = 0 with n - 2 dof.
+    t = fit["b"] / fit["b_se"]
+    assert fit["b_pvalue"] == pytest.approx(2 * student_t.sf(abs(t), fit["dof"]), rel=1e-6)
+    flat = bench_scaling.fit_log_law(sizes, a + rng.normal(0, 2e-4, len(sizes)))
+    assert flat["b_pvalue"] > fit["b_pvalue"]
     # The band is t(0.975, dof) standard errors of the fitted mean wide on each side.
     low, high = bench_scaling.fit_band(fit, sizes)
     x = np.log(sizes)
