@@ -97,7 +97,7 @@ def build_stages(plan: Plan) -> list[Stage]:
     ``mxt_plus_pretrained`` (and, for the Fig. 4 Scoop targets, ``mxt_pretrained``) pretrained on the plan's
     embodiments, the human included, on both tasks without the held-out targets, then finetuned on them; each
     policy evaluated in every variant. The order serves one cell at a time (``cells_first``), so that a run
-    stopped by ``--max_hours`` or a kill leaves whole cells behind.
+    stopped by ``--max_hours`` or a kill leaves finished cells and at most one unfinished one.
     """
     highest_collect_seed = COLLECT_SEED + COLLECT_ATTEMPTS_PER_DEMO * max(plan.target_demos, plan.pretrain_demos)
     if highest_collect_seed > EVAL_SEED:
@@ -258,11 +258,8 @@ def cells_first(stages: list[Stage], targets: tuple[Target, ...]) -> list[Stage]
 
     rank = {method: index for index, method in enumerate(CELL_ORDER)}
     place = {(t.embodiment, t.task): index for index, t in enumerate(targets)}
-    evals = [stage for stage in stages if stage.kind == "eval"]
-    for stage in sorted(
-        evals,
-        key=lambda s: (place[s.info["embodiment"], s.info["task"]], rank[s.info["method"]], evals.index(s)),
-    ):
+    evals = [stage for stage in stages if stage.kind == "eval"]  # sorted() is stable: variants keep their order
+    for stage in sorted(evals, key=lambda s: (place[s.info["embodiment"], s.info["task"]], rank[s.info["method"]])):
         visit(stage)
     for stage in stages:  # stages no evaluation needs
         visit(stage)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from scipy.stats import t as student_t
+from scipy import stats
 
 SCRIPT = Path(__file__).parents[2] / "benchmarks" / "bench_scaling.py"
 _spec = importlib.util.spec_from_file_location("bench_scaling", SCRIPT)
@@ -78,15 +78,13 @@ def test_fit_recovers_a_and_b_with_ordinary_least_squares_uncertainty():
     assert fit["cov_ab"] == pytest.approx(cov[0, 1], rel=1e-6)
     # The slope's p-value is the two-sided t test of b = 0 with n - 2 dof.
     t = fit["b"] / fit["b_se"]
-    assert fit["b_pvalue"] == pytest.approx(2 * student_t.sf(abs(t), fit["dof"]), rel=1e-6)
+    assert fit["b_pvalue"] == pytest.approx(2 * stats.t.sf(abs(t), fit["dof"]), rel=1e-6)
     flat = bench_scaling.fit_log_law(sizes, a + rng.normal(0, 2e-4, len(sizes)))
     assert flat["b_pvalue"] > fit["b_pvalue"]
     # The band is t(0.975, dof) standard errors of the fitted mean wide on each side.
     low, high = bench_scaling.fit_band(fit, sizes)
     x = np.log(sizes)
     se = np.sqrt(np.einsum("ni,ij,nj->n", np.stack([x, np.ones_like(x)], 1), cov, np.stack([x, np.ones_like(x)], 1)))
-    from scipy import stats
-
     assert (high - low) / 2 == pytest.approx(stats.t.ppf(0.975, 4) * se, rel=1e-6)
 
 

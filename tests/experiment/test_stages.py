@@ -3,8 +3,8 @@ import re
 import pytest
 
 from lerobot_egox.envs.registration import SIMULATED
-from lerobot_egox.experiment.plans import EVAL_SEED, PLANS, Target
-from lerobot_egox.experiment.stages import build_stages
+from lerobot_egox.experiment.plans import EVAL_SEED, METHODS, PLANS, Target
+from lerobot_egox.experiment.stages import CELL_ORDER, Stage, build_stages, cells_first
 
 
 def by_name(stages):
@@ -127,10 +127,9 @@ def test_stages_serve_one_cell_at_a_time_with_act_last_in_each_target(plan_name)
     plan = PLANS[plan_name]
     stages = build_stages(plan)
     position = {stage.name: index for index, stage in enumerate(stages)}
-    assert len(position) == len(stages)
     for stage in stages:
         assert all(position[name] < position[stage.name] for name in stage.inputs), stage.name
-    # Each training is followed directly by its evaluations, and each evaluation by the next cell's stages.
+    # Each evaluation directly follows its training or its sibling evaluation.
     for index, stage in enumerate(stages):
         if stage.kind == "eval":
             before = stages[index - 1]
@@ -140,7 +139,17 @@ def test_stages_serve_one_cell_at_a_time_with_act_last_in_each_target(plan_name)
     assert [(e, t) for e, t, _ in order] == sorted(((e, t) for e, t, _ in order), key=targets.index)
     for target in targets:
         methods = list(dict.fromkeys(m for e, t, m in order if (e, t) == target))
-        assert methods[0] == "mxt_plus_scratch" and methods[-1] == "act"
+        documented = ("mxt_plus_scratch", "mxt_plus_pretrained", "mxt_pretrained", "act")  # docs/experiments.md
+        assert methods == [m for m in documented if m in methods]
     # The first cell needs only its target's demos: no pretraining runs before the first result.
     first_eval = next(index for index, stage in enumerate(stages) if stage.kind == "eval")
     assert [s.kind for s in stages[:first_eval]] == ["collect", "train"]
+
+
+def test_cell_order_covers_every_method_and_keeps_every_stage():
+    assert sorted(CELL_ORDER) == sorted(METHODS)
+    stages = build_stages(PLANS["smoke"])
+    loose = Stage("collect/unused", "collect", ("egox-collect",), (), "0" * 64, "collect/unused-0000000000", 1.0)
+    reordered = cells_first([*reversed(stages), loose], PLANS["smoke"].targets)
+    assert sorted(s.key for s in reordered) == sorted(s.key for s in [*stages, loose])
+    assert len(reordered) == len(stages) + 1
