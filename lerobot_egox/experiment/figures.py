@@ -15,6 +15,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+from matplotlib.patches import Patch
 
 from lerobot_egox.envs.registration import VARIANTS
 
@@ -62,13 +63,17 @@ def plot_methods(rows: Sequence[dict], methods: Sequence[str], path: Path, title
                     heights.append(value)
                     errors[0].append(max(0.0, value - bounds[0]))
                     errors[1].append(max(0.0, bounds[1] - value))
-                legend = METHOD_LABELS.get(method, method)
-                ax.bar(xs, heights, width, yerr=errors, capsize=2, color=colors[method], label=legend)
+                if xs:
+                    legend = METHOD_LABELS.get(method, method)
+                    ax.bar(xs, heights, width, yerr=errors, capsize=2, color=colors[method], label=legend)
             ax.set_xticks(range(len(targets)), targets, rotation=30, ha="right")
             ax.set_ylim(0, 1.05)
             ax.set_title(f"{label}, {variant}")
             ax.grid(axis="y", alpha=0.3)
-    axes[0][0].legend(fontsize="small", loc="upper left")
+    # One legend for the figure's methods that have a cell, in their own colours (an empty bar set has none).
+    drawn = [method for method in methods if any(row["method"] == method for row in rows)]
+    handles = [Patch(color=colors[method], label=METHOD_LABELS.get(method, method)) for method in drawn]
+    axes[0][0].legend(handles=handles, fontsize="small", loc="upper left")
     figure.suptitle(title)
     figure.tight_layout()
     figure.savefig(path, dpi=120)

@@ -42,3 +42,12 @@ def test_a_labelled_row_is_drawn_as_its_own_group(monkeypatch, tmp_path):
     rows = [cell("z1:scoop", "id", "act", [True]), {**cell("z1:scoop", "id", "act", [False]), "label": "pooled"}]
     figure = drawn_figure(monkeypatch, rows, ("act",), tmp_path / "f.png")
     assert [tick.get_text() for tick in figure.axes[0].get_xticklabels()] == ["z1:scoop", "pooled"]
+
+
+def test_the_legend_names_only_the_methods_drawn_each_in_its_colour(monkeypatch, tmp_path):
+    rows = [cell("xarm7:scoop", v, "mxt_plus_scratch", [False, True]) for v in ("id", "ood")]
+    methods = ("act", "mxt_plus_scratch", "mxt_plus_pretrained")
+    legend = drawn_figure(monkeypatch, rows, methods, tmp_path / "3.png").axes[0].get_legend()
+    labels = [text.get_text() for text in legend.get_texts()]
+    assert labels == [figures.METHOD_LABELS["mxt_plus_scratch"]]
+    assert [to_rgba(handle.get_facecolor()) for handle in legend.legend_handles] == [to_rgba("C1")]
