@@ -9,6 +9,10 @@ intermediate ones a learning curve); fits ``L = a + b ln(D)`` with D the number 
 ``OUT/scaling.json`` and ``OUT/scaling.png``. Each training is cached under OUT and skipped when its record
 exists; an interrupted one resumes from its last checkpoint, or restarts when it has none.
 
+With ``--eval-episodes N``: each subset's final checkpoint through the stock ``lerobot-eval`` on N new scenes of
+the data's env (the ``egox-collect`` settings in its ``meta/egox.json``) from seed 100,000, never collected, and
+the correlations of held-out loss with success rate and with task score over the subsets (``OUT/evaluation.png``).
+
 With ``--experiment RUN_DIR`` (an ``egox-experiment`` run): collects ``--heldout-demos`` new demos of every
 evaluated (embodiment, task, variant) with ``egox-collect`` from seed 50,000 (disjoint from the collection seeds
 0.. and the evaluation seeds 100,000..), computes each evaluated checkpoint's offline loss on them, and the
@@ -16,7 +20,7 @@ Pearson and Spearman correlations between offline loss and success rate per loss
 ``OUT/experiment.png``).
 
     .venv/bin/python benchmarks/bench_scaling.py --data data/z1_scoop_50 --fractions 0.125,0.25,0.5,1 \\
-        --val-episodes 5 --steps 3000 --out outputs/bench_scaling [--experiment outputs/exp_cpu]
+        --val-episodes 5 --steps 3000 --out outputs/bench_scaling [--eval-episodes 10] [--experiment outputs/exp_cpu]
 """
 
 from __future__ import annotations
@@ -42,13 +46,14 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy import stats
 
-from lerobot_egox.experiment.plans import COLLECT_ATTEMPTS_PER_DEMO, CPU_POLICY_ARGS
+from lerobot_egox.experiment.plans import COLLECT_ATTEMPTS_PER_DEMO, CPU_POLICY_ARGS, EVAL_SEED
 
 BATCH_SIZE = 32
 MIN_FIT_POINTS = 3  # a two-parameter fit on fewer points has no residual to estimate its uncertainty from
 MIN_CORRELATION_POINTS = 3  # Pearson's and Spearman's p-values need at least 3 pairs
 CONFIDENCE = 0.95  # of the fit's band
 HELDOUT_SEED = 50_000  # first egox-collect seed of the held-out demos of --experiment
+EVAL_BATCH_SIZE = 2  # lerobot-eval envs at once (--eval.batch_size)
 DATA_SIZE = "training frames"  # what D counts
 # The settings that make a training stage; a run folder refuses other values (the fractions may change).
 STAGE_SETTINGS = ("data", "val_episodes", "steps", "policy", "extra_args", "checkpoint_every", "batch_size")
@@ -140,13 +145,14 @@ def fit_band(fit: dict, sizes: Sequence[float], confidence: float = CONFIDENCE) 
     return mean - half, mean + half
 
 
-def correlate(losses: Sequence[float], successes: Sequence[float]) -> dict:
-    """Pearson r and Spearman rho of offline loss against success rate, with n and two-sided p-values; a
-    ``refused`` reason instead when they are undefined (fewer than 3 pairs, or a constant side)."""
+def correlate(losses: Sequence[float], successes: Sequence[float], outcome: str = "success rate") -> dict:
+    """Pearson r and Spearman rho of offline loss against ``outcome`` (success rate, or a task score), with n and
+    two-sided p-values; a ``refused`` reason instead when they are undefined (fewer than 3 pairs, or a constant
+    side)."""
     n = len(losses)
     if n < MIN_CORRELATION_POINTS:
         return {"n": n, "refused": f"{n} pair(s); a correlation with a p-value needs at least {MIN_CORRELATION_POINTS}"}
-    for name, values in (("offline loss", losses), ("success rate", successes)):
+    for name, values in (("offline loss", losses), (outcome, successes)):
         if len(set(values)) == 1:
             return {"n": n, "refused": f"every {name} is {values[0]:g}: a correlation with a constant is undefined"}
     pearson, spearman = stats.pearsonr(losses, successes), stats.spearmanr(losses, successes)
@@ -271,6 +277,86 @@ def _scaling_points(data: Path, repo_id: str, split: Split, lengths: list[int], 
     return rows
 
 
+# ----- evaluation: the subsets' checkpoints in the data's env --------------------------------------------------------
+
+
+def data_env(data: Path, episodes: int) -> dict:
+    """The env of a dataset's demos: embodiment, task, variant and image size of the one ``egox-collect`` run its
+    ``meta/egox.json`` names. Refuses other data, and demos whose seeds could reach the evaluation seeds."""
+    path = data / "meta" / "egox.json"
+    record = json.loads(path.read_text()) if path.is_file() else {}
+    sources = [source for source in record.get("sources", []) if source.get("source") == "egox-collect"]
+    if len(sources) != 1:
+        raise SystemExit(
+            f"{path}: --eval-episodes needs the demos of one egox-collect run (its settings name the env); "
+            f"found {len(sources)} egox-collect source(s)"
+        )
+    settings = sources[0]["settings"]
+    last_seed = settings["seed"] + COLLECT_ATTEMPTS_PER_DEMO * episodes - 1  # egox-collect's default attempts
+    if last_seed >= EVAL_SEED:
+        raise SystemExit(
+            f"{path}: the demos' seeds ({settings['seed']} up to {last_seed}) may reach the evaluation seeds from "
+            f"{EVAL_SEED}: evaluation would not be on new scenes"
+        )
+    env = {key: settings[key] for key in ("embodiment", "task", "variant")}
+    return env | {"image_size": list(record["image_size"]), "collect_seeds": [settings["seed"], last_seed]}
+
+
+def _evaluations(finals: Sequence[dict], env: dict, episodes: int, episode_length: int, out: Path) -> list[dict]:
+    """Each final checkpoint through the stock ``lerobot-eval`` on ``episodes`` scenes of ``env`` from
+    ``EVAL_SEED``: its held-out loss with its success rate and score (Wilson and t intervals). Each run is cached
+    in ``OUT/eval/<n>ep``; an interrupted one starts again."""
+    from lerobot_egox.commands import lerobot_eval_command, run_command
+    from lerobot_egox.experiment.results import eval_summary
+
+    points = []
+    for row in finals:
+        folder = out / "eval" / f"{row['n_episodes']}ep"
+        info = folder / "eval_info.json"
+        if not info.is_file() and not (Path(row["checkpoint"]) / "config.json").is_file():
+            raise SystemExit(
+                f"{row['checkpoint']}: no saved policy to evaluate; delete {out / 'train' / folder.name}.json to "
+                "train that subset again"
+            )
+        if not info.is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            command = lerobot_eval_command(
+                row["checkpoint"],
+                folder,
+                env["embodiment"],
+                env["task"],
+                variant=env["variant"],
+                n_episodes=episodes,
+                batch_size=EVAL_BATCH_SIZE,
+                image_size=tuple(env["image_size"]),
+                episode_length=episode_length,
+                seed=EVAL_SEED,
+            )
+            run_command(command, log=out / "logs" / f"eval_{folder.name}.log")
+        summary, _ = eval_summary(info)
+        if summary["n_episodes"] != episodes:
+            raise SystemExit(f"{info}: {summary['n_episodes']} episodes, not --eval-episodes {episodes}; delete it")
+        point = {key: row[key] for key in ("n_episodes", "frames", "loss", "loss_type", "checkpoint")}
+        point |= {"eval_episodes": episodes, "eval_seed": EVAL_SEED}
+        point |= {key: summary[key] for key in ("success_rate", "ci95", "score", "score_ci95")}
+        point |= {key: summary[key] for key in ("episode_successes", "episode_scores")}
+        points.append(point)
+        print(
+            f"{row['n_episodes']:>8} {row['loss']:>12.5f} {summary['success_rate']:>8.2f} {summary['score']:>8.3f}",
+            flush=True,
+        )
+    return points
+
+
+def evaluation_correlations(points: Sequence[dict]) -> dict[str, dict]:
+    """``correlate`` of held-out loss with success rate and with score over the evaluated subsets."""
+    losses = [p["loss"] for p in points]
+    return {
+        "success_rate": correlate(losses, [p["success_rate"] for p in points]),
+        "score": correlate(losses, [p["score"] for p in points], outcome="score"),
+    }
+
+
 # ----- experiment: offline loss against success --------------------------------------------------------------------
 
 
@@ -330,6 +416,15 @@ def _experiment_points(run_dir: Path, demos: int, out: Path) -> tuple[list[dict]
     return points, demos_record
 
 
+def describe_correlation(correlation: dict) -> str:
+    """One line of a ``correlate`` result: its refusal, or r, rho, their p-values and n."""
+    c = correlation
+    return c.get("refused") or (
+        f"Pearson r {c['pearson_r']:.3f} (p {c['pearson_p']:.3g}), Spearman rho {c['spearman_rho']:.3f} "
+        f"(p {c['spearman_p']:.3g}), n {c['n']}"
+    )
+
+
 def correlations_by_loss_type(points: Sequence[dict]) -> dict[str, dict]:
     """``correlate`` over the points of each loss type (losses of different types are never mixed)."""
     types = dict.fromkeys(p["loss_type"] for p in points)
@@ -375,6 +470,32 @@ def plot_scaling(rows: Sequence[dict], fit: dict | None, note: str, path: Path) 
     for ax in (scaling, curves):
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def plot_evaluation(points: Sequence[dict], correlations: dict[str, dict], path: Path) -> None:
+    """Success rate and score of each subset's final checkpoint (with their 95% intervals) against its held-out
+    loss, one panel each."""
+    figure, axes = plt.subplots(1, 2, figsize=(10.0, 4.2))
+    for ax, (key, interval, label) in zip(
+        axes, (("success_rate", "ci95", "success rate"), ("score", "score_ci95", "task score")), strict=True
+    ):
+        for p in points:
+            low, high = p[interval] if p[interval] is not None else (p[key], p[key])
+            ax.errorbar(p["loss"], p[key], yerr=[[p[key] - low], [high - p[key]]], fmt="o", color="C0", capsize=3)
+            ax.annotate(f"{p['n_episodes']} ep", (p["loss"], p[key]), textcoords="offset points", xytext=(5, 5))
+        c = correlations[key]
+        title = c.get("refused") or (
+            f"Pearson r={c['pearson_r']:.2f} (p={c['pearson_p']:.2g}), "
+            f"Spearman rho={c['spearman_rho']:.2f} (p={c['spearman_p']:.2g}), n={c['n']}"
+        )
+        ax.set_title(f"{label} against held-out loss\n{title}", fontsize="small")
+        ax.set_xlabel(f"held-out action loss ({points[0]['loss_type']})")
+        ax.set_ylabel(label)
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
@@ -426,6 +547,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_scaling"))
     parser.add_argument("--experiment", type=Path, help="an egox-experiment run folder: loss against success")
     parser.add_argument("--heldout-demos", type=int, default=10, help="new demos per evaluated target and variant")
+    parser.add_argument(
+        "--eval-episodes", type=int, default=0, help="lerobot-eval episodes of each final checkpoint (0: none)"
+    )
+    parser.add_argument("--eval-episode-length", type=int, default=0, help="env steps per episode (0: the task's)")
     args = parser.parse_args(argv)
     args.checkpoint_every = args.checkpoint_every or max(1, args.steps // 4)
 
@@ -471,6 +596,21 @@ def main(argv: Sequence[str] | None = None) -> None:
         result["fit"] = {"refused": str(error)}
     print(note)
 
+    if args.eval_episodes:
+        env = data_env(data, meta.total_episodes)
+        print(
+            f"\n{'episodes':>8} {'held-out loss':>12} {'success':>8} {'score':>8}  ({env['embodiment']}:{env['task']})"
+        )
+        try:
+            points = _evaluations(finals, env, args.eval_episodes, args.eval_episode_length, out)
+        except CommandError as error:
+            raise SystemExit(str(error)) from None
+        correlations = evaluation_correlations(points)
+        result["evaluation"] = {"env": env, "points": points, "correlations": correlations}
+        plot_evaluation(points, correlations, out / "evaluation.png")
+        for key, c in correlations.items():
+            print(f"loss against {key}: {describe_correlation(c)}")
+
     if args.experiment:
         print(f"\n{'target':<18} {'method':<20} {'success':>8} {'loss':>10}  loss type")
         try:
@@ -483,14 +623,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         (out / "experiment.json").write_text(json.dumps(experiment, indent=2) + "\n")
         plot_correlation(points, correlations, out / "experiment.png")
         for kind, c in correlations.items():
-            print(
-                f"{kind}: "
-                + (
-                    c.get("refused")
-                    or f"Pearson r {c['pearson_r']:.3f} (p {c['pearson_p']:.3g}), Spearman rho {c['spearman_rho']:.3f} "
-                    f"(p {c['spearman_p']:.3g}), n {c['n']}"
-                )
-            )
+            print(f"{kind}: {describe_correlation(c)}")
         result["experiment"] = {"file": "experiment.json", "correlations": correlations}
 
     (out / "scaling.json").write_text(json.dumps(result, indent=2) + "\n")

@@ -111,6 +111,46 @@ def test_correlations_per_loss_type_with_n_and_p_values_and_refusals():
     assert flat == {"n": 3, "refused": "every success rate is 0: a correlation with a constant is undefined"}
 
 
+def test_evaluation_correlates_loss_with_success_and_with_score_separately():
+    points = [
+        {"loss": loss, "success_rate": success, "score": score}
+        for loss, success, score in [(0.12, 0.0, 0.40), (0.11, 0.0, 0.55), (0.10, 0.0, 0.60), (0.09, 0.0, 0.80)]
+    ]
+    correlations = bench_scaling.evaluation_correlations(points)
+    assert correlations["success_rate"]["refused"].startswith("every success rate is 0")
+    score = correlations["score"]
+    assert score["n"] == 4 and score["spearman_rho"] == pytest.approx(-1.0) and score["pearson_r"] < -0.9
+    points[0]["score"] = points[1]["score"] = points[2]["score"] = points[3]["score"] = 0.5
+    assert bench_scaling.evaluation_correlations(points)["score"]["refused"].startswith("every score is 0.5")
+
+
+def _egox_record(root: Path, sources: list[dict]) -> Path:
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "egox.json").write_text(json.dumps({"image_size": [96, 96], "sources": sources}))
+    return root
+
+
+def test_the_data_env_is_read_from_its_egox_collect_settings_and_must_leave_the_eval_seeds_unused(tmp_path):
+    collect = {"embodiment": "z1", "task": "scoop", "variant": "id", "seed": 0, "keep_failed": False}
+    data = _egox_record(tmp_path / "demos", [{"source": "egox-collect", "settings": collect}])
+    env = bench_scaling.data_env(data, episodes=45)
+    assert env == {
+        "embodiment": "z1",
+        "task": "scoop",
+        "variant": "id",
+        "image_size": [96, 96],
+        "collect_seeds": [0, 134],
+    }
+    late = _egox_record(tmp_path / "late", [{"source": "egox-collect", "settings": collect | {"seed": 99_900}}])
+    with pytest.raises(SystemExit, match=r"late/meta/egox.json: the demos' seeds \(99900 up to 100034\)"):
+        bench_scaling.data_env(late, episodes=45)
+    converted = _egox_record(tmp_path / "converted", [{"source": "egodex", "settings": {}}])
+    with pytest.raises(SystemExit, match=r"converted/meta/egox.json: .*found 0 egox-collect source"):
+        bench_scaling.data_env(converted, episodes=45)
+    with pytest.raises(SystemExit, match=r"missing/meta/egox.json: .*found 0"):
+        bench_scaling.data_env(tmp_path / "missing", episodes=45)
+
+
 @pytest.mark.slow
 def test_the_script_trains_nested_subsets_fits_and_resumes(tmp_path, capsys):
     """Seven synthetic xArm7 episodes, the last two held out; 2, 3 and 5 training episodes, 4 steps each."""
@@ -158,6 +198,50 @@ def test_the_script_trains_nested_subsets_fits_and_resumes(tmp_path, capsys):
 
     with pytest.raises(SystemExit, match="other settings \\(steps"):
         bench_scaling.main([*argv, "--steps=6"])
+
+
+@pytest.mark.slow
+def test_the_subsets_final_checkpoints_are_evaluated_on_new_scenes_of_the_datas_env(tmp_path):
+    """Five real Z1 Scoop demos (egox-collect, 24 steps), the last held out; 1, 2 and 4 training episodes, 2 steps
+    each; every final checkpoint through lerobot-eval, one 6-step episode from seed 100,000."""
+    from lerobot_egox.scripts.collect import main as collect
+
+    data = tmp_path / "z1_scoop"
+    argv = ["--embodiment=z1", "--task=scoop", "--episodes=5", f"--root={data}", "--max_steps=24", "--keep_failed"]
+    assert collect([*argv, "--image_size", "32", "32"]) == 0
+    out = tmp_path / "out"
+    argv = [
+        f"--data={data}",
+        "--fractions=0.25,0.5,1",
+        "--val-episodes=1",
+        "--steps=2",
+        "--extra-args=--policy.chunk_size=8 --policy.n_action_steps=4 --policy.dream_offsets=[2,4]",
+        f"--out={out}",
+        "--eval-episodes=1",
+        "--eval-episode-length=6",
+    ]
+    bench_scaling.main(argv)
+    evaluation = json.loads((out / "scaling.json").read_text())["evaluation"]
+    assert evaluation["env"] == {
+        "embodiment": "z1",
+        "task": "scoop",
+        "variant": "id",
+        "image_size": [32, 32],
+        "collect_seeds": [0, 14],
+    }
+    assert [(p["n_episodes"], p["eval_episodes"], p["eval_seed"]) for p in evaluation["points"]] == [
+        (1, 1, 100_000),
+        (2, 1, 100_000),
+        (4, 1, 100_000),
+    ]
+    for point in evaluation["points"]:
+        log = (out / "logs" / f"eval_{point['n_episodes']}ep.log").read_text()
+        assert f"--policy.path={point['checkpoint']}" in log and "--env.episode_length=6" in log
+        assert "--seed=100000" in log and "--env.embodiment=z1" in log
+    assert set(evaluation["correlations"]) == {"success_rate", "score"}
+    assert (out / "evaluation.png").read_bytes()[:4] == b"\x89PNG"
+    bench_scaling.main(argv)  # cached: no second lerobot-eval
+    assert (out / "logs" / "eval_1ep.log").read_text().count("$ ") == 1
 
 
 @pytest.mark.slow
