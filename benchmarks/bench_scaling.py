@@ -202,6 +202,7 @@ def _train(
     if record_path.exists():
         return json.loads(record_path.read_text())
     _losses_path(out).unlink(missing_ok=True)  # losses of an earlier attempt's checkpoints
+    shutil.rmtree(out.parent.parent / "eval" / out.name, ignore_errors=True)  # and their evaluation
     start = time.monotonic()
     resumed = (out / CHECKPOINT / "train_config.json").is_file()
     if resumed:
@@ -267,7 +268,8 @@ def _scaling_points(data: Path, repo_id: str, split: Split, lengths: list[int], 
             )
             row = {"fraction": fraction, "n_episodes": len(episodes), "frames": frames, "step": int(folder)}
             row |= {"samples_seen": int(folder) * BATCH_SIZE, "final": folder == record["checkpoints"][-1]}
-            row |= {key: loss[key] for key in ("loss", "n_samples", "loss_type", "checkpoint")}
+            row |= {key: loss[key] for key in ("loss", "n_samples", "loss_type")}
+            row["checkpoint"] = str(checkpoint)  # where it is now (the cached loss keeps the path it had)
             rows.append(row)
             kind = "final" if row["final"] else "intermediate"
             print(
@@ -285,11 +287,11 @@ def data_env(data: Path, episodes: int) -> dict:
     ``meta/egox.json`` names. Refuses other data, and demos whose seeds could reach the evaluation seeds."""
     path = data / "meta" / "egox.json"
     record = json.loads(path.read_text()) if path.is_file() else {}
-    sources = [source for source in record.get("sources", []) if source.get("source") == "egox-collect"]
-    if len(sources) != 1:
+    sources = record.get("sources", [])
+    if [source.get("source") for source in sources] != ["egox-collect"]:
         raise SystemExit(
-            f"{path}: --eval-episodes needs the demos of one egox-collect run (its settings name the env); "
-            f"found {len(sources)} egox-collect source(s)"
+            f"{path}: --eval-episodes needs the demos of one egox-collect run alone (its settings name the env); "
+            f"found sources {[source.get('source') for source in sources]}"
         )
     settings = sources[0]["settings"]
     last_seed = settings["seed"] + COLLECT_ATTEMPTS_PER_DEMO * episodes - 1  # egox-collect's default attempts
@@ -312,7 +314,11 @@ def _evaluations(finals: Sequence[dict], env: dict, episodes: int, episode_lengt
     points = []
     for row in finals:
         folder = out / "eval" / f"{row['n_episodes']}ep"
-        info = folder / "eval_info.json"
+        info, request_path = folder / "eval_info.json", folder / "request.json"
+        request = {"checkpoint": row["checkpoint"], "episodes": episodes, "episode_length": episode_length}
+        request |= {"seed": EVAL_SEED, "env": env}
+        if request_path.is_file() and json.loads(request_path.read_text()) != request:
+            shutil.rmtree(folder)  # made for another checkpoint or other settings
         if not info.is_file() and not (Path(row["checkpoint"]) / "config.json").is_file():
             raise SystemExit(
                 f"{row['checkpoint']}: no saved policy to evaluate; delete {out / 'train' / folder.name}.json to "
@@ -333,11 +339,12 @@ def _evaluations(finals: Sequence[dict], env: dict, episodes: int, episode_lengt
                 seed=EVAL_SEED,
             )
             run_command(command, log=out / "logs" / f"eval_{folder.name}.log")
+            request_path.write_text(json.dumps(request, indent=2) + "\n")
         summary, _ = eval_summary(info)
         if summary["n_episodes"] != episodes:
             raise SystemExit(f"{info}: {summary['n_episodes']} episodes, not --eval-episodes {episodes}; delete it")
         point = {key: row[key] for key in ("n_episodes", "frames", "loss", "loss_type", "checkpoint")}
-        point |= {"eval_episodes": episodes, "eval_seed": EVAL_SEED}
+        point |= {"eval_episodes": episodes, "eval_episode_length": episode_length, "eval_seed": EVAL_SEED}
         point |= {key: summary[key] for key in ("success_rate", "ci95", "score", "score_ci95")}
         point |= {key: summary[key] for key in ("episode_successes", "episode_scores")}
         points.append(point)
@@ -566,6 +573,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         split = split_episodes(meta.total_episodes, args.val_episodes, fractions)
     except (ValueError, FileNotFoundError) as error:
         raise SystemExit(f"{data}: {error}") from None
+    if args.eval_episodes < 0:
+        raise SystemExit(f"--eval-episodes is a number of episodes >= 0, not {args.eval_episodes}")
+    env = data_env(data, meta.total_episodes) if args.eval_episodes else None  # refused before any training
     lengths = [int(n) for n in meta.episodes["length"]]
     settings = {"data": str(data), "val_episodes": args.val_episodes, "steps": args.steps, "policy": args.policy}
     settings |= {"extra_args": args.extra_args, "checkpoint_every": args.checkpoint_every, "batch_size": BATCH_SIZE}
@@ -596,8 +606,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         result["fit"] = {"refused": str(error)}
     print(note)
 
-    if args.eval_episodes:
-        env = data_env(data, meta.total_episodes)
+    if env is not None:
         print(
             f"\n{'episodes':>8} {'held-out loss':>12} {'success':>8} {'score':>8}  ({env['embodiment']}:{env['task']})"
         )

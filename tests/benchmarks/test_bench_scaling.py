@@ -126,28 +126,33 @@ def test_evaluation_correlates_loss_with_success_and_with_score_separately():
 
 def _egox_record(root: Path, sources: list[dict]) -> Path:
     (root / "meta").mkdir(parents=True)
-    (root / "meta" / "egox.json").write_text(json.dumps({"image_size": [96, 96], "sources": sources}))
+    (root / "meta" / "egox.json").write_text(json.dumps({"image_size": [96, 128], "sources": sources}))
     return root
 
 
 def test_the_data_env_is_read_from_its_egox_collect_settings_and_must_leave_the_eval_seeds_unused(tmp_path):
-    collect = {"embodiment": "z1", "task": "scoop", "variant": "id", "seed": 0, "keep_failed": False}
+    collect = {"embodiment": "z1", "task": "scoop", "variant": "ood", "seed": 0, "keep_failed": False}
     data = _egox_record(tmp_path / "demos", [{"source": "egox-collect", "settings": collect}])
     env = bench_scaling.data_env(data, episodes=45)
     assert env == {
         "embodiment": "z1",
         "task": "scoop",
-        "variant": "id",
-        "image_size": [96, 96],
+        "variant": "ood",
+        "image_size": [96, 128],
         "collect_seeds": [0, 134],
     }
-    late = _egox_record(tmp_path / "late", [{"source": "egox-collect", "settings": collect | {"seed": 99_900}}])
-    with pytest.raises(SystemExit, match=r"late/meta/egox.json: the demos' seeds \(99900 up to 100034\)"):
+    last_free = _egox_record(tmp_path / "free", [{"source": "egox-collect", "settings": collect | {"seed": 99_865}}])
+    assert bench_scaling.data_env(last_free, episodes=45)["collect_seeds"] == [99_865, 99_999]
+    late = _egox_record(tmp_path / "late", [{"source": "egox-collect", "settings": collect | {"seed": 99_866}}])
+    with pytest.raises(SystemExit, match=r"late/meta/egox.json: the demos' seeds \(99866 up to 100000\)"):
         bench_scaling.data_env(late, episodes=45)
+    mixed = [{"source": "egox-collect", "settings": collect}, {"source": "egodex", "settings": {}}]
+    with pytest.raises(SystemExit, match=r"mixed/meta/egox.json: .*found sources \['egox-collect', 'egodex'\]"):
+        bench_scaling.data_env(_egox_record(tmp_path / "mixed", mixed), episodes=45)
     converted = _egox_record(tmp_path / "converted", [{"source": "egodex", "settings": {}}])
-    with pytest.raises(SystemExit, match=r"converted/meta/egox.json: .*found 0 egox-collect source"):
+    with pytest.raises(SystemExit, match=r"converted/meta/egox.json: .*found sources \['egodex'\]"):
         bench_scaling.data_env(converted, episodes=45)
-    with pytest.raises(SystemExit, match=r"missing/meta/egox.json: .*found 0"):
+    with pytest.raises(SystemExit, match=r"missing/meta/egox.json: .*found sources \[\]"):
         bench_scaling.data_env(tmp_path / "missing", episodes=45)
 
 
@@ -242,6 +247,10 @@ def test_the_subsets_final_checkpoints_are_evaluated_on_new_scenes_of_the_datas_
     assert (out / "evaluation.png").read_bytes()[:4] == b"\x89PNG"
     bench_scaling.main(argv)  # cached: no second lerobot-eval
     assert (out / "logs" / "eval_1ep.log").read_text().count("$ ") == 1
+    bench_scaling.main([*argv[:-1], "--eval-episode-length=4"])  # another request: evaluated again
+    assert (out / "logs" / "eval_1ep.log").read_text().count("$ ") == 2
+    evaluation = json.loads((out / "scaling.json").read_text())["evaluation"]
+    assert {p["eval_episode_length"] for p in evaluation["points"]} == {4}
 
 
 @pytest.mark.slow
