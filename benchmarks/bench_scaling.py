@@ -319,12 +319,12 @@ def _evaluations(finals: Sequence[dict], env: dict, episodes: int, episode_lengt
         request |= {"seed": EVAL_SEED, "env": env}
         if request_path.is_file() and json.loads(request_path.read_text()) != request:
             shutil.rmtree(folder)  # made for another checkpoint or other settings
-        if not info.is_file() and not (Path(row["checkpoint"]) / "config.json").is_file():
-            raise SystemExit(
-                f"{row['checkpoint']}: no saved policy to evaluate; delete {out / 'train' / folder.name}.json to "
-                "train that subset again"
-            )
         if not info.is_file():
+            if not (Path(row["checkpoint"]) / "config.json").is_file():
+                raise SystemExit(
+                    f"{row['checkpoint']}: no saved policy to evaluate; delete {out / 'train' / folder.name}.json to "
+                    "train that subset again"
+                )
             shutil.rmtree(folder, ignore_errors=True)
             command = lerobot_eval_command(
                 row["checkpoint"],
