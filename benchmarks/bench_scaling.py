@@ -47,6 +47,7 @@ import numpy as np
 from scipy import stats
 
 from lerobot_egox.experiment.plans import COLLECT_ATTEMPTS_PER_DEMO, CPU_POLICY_ARGS, EVAL_SEED
+from lerobot_egox.scripts.collect import DEFAULT_ATTEMPTS_PER_EPISODE
 
 BATCH_SIZE = 32
 MIN_FIT_POINTS = 3  # a two-parameter fit on fewer points has no residual to estimate its uncertainty from
@@ -284,7 +285,8 @@ def _scaling_points(data: Path, repo_id: str, split: Split, lengths: list[int], 
 
 def data_env(data: Path, episodes: int) -> dict:
     """The env of a dataset's demos: embodiment, task, variant and image size of the one ``egox-collect`` run its
-    ``meta/egox.json`` names. Refuses other data, and demos whose seeds could reach the evaluation seeds."""
+    ``meta/egox.json`` names. Refuses other data, and demos whose seeds could reach the evaluation seeds: those of
+    the run's recorded ``max_attempts`` (records that predate it: egox-collect's default for ``episodes``)."""
     path = data / "meta" / "egox.json"
     record = json.loads(path.read_text()) if path.is_file() else {}
     sources = record.get("sources", [])
@@ -294,7 +296,7 @@ def data_env(data: Path, episodes: int) -> dict:
             f"found sources {[source.get('source') for source in sources]}"
         )
     settings = sources[0]["settings"]
-    last_seed = settings["seed"] + COLLECT_ATTEMPTS_PER_DEMO * episodes - 1  # egox-collect's default attempts
+    last_seed = settings["seed"] + settings.get("max_attempts", DEFAULT_ATTEMPTS_PER_EPISODE * episodes) - 1
     if last_seed >= EVAL_SEED:
         raise SystemExit(
             f"{path}: the demos' seeds ({settings['seed']} up to {last_seed}) may reach the evaluation seeds from "

@@ -20,6 +20,8 @@ from lerobot_egox import layout
 from lerobot_egox.library_output import quiet_library_output
 from lerobot_egox.scripts.flags import add_flag
 
+DEFAULT_ATTEMPTS_PER_EPISODE = 3  # --max_attempts defaults to this many expert attempts (seeds) per kept episode
+
 
 def slot_values(vector: layout.Vector, values: np.ndarray, sizes: dict[str, int]) -> dict[str, np.ndarray]:
     """The slots an embodiment fills (leading ``sizes[slot]`` dims) of a flat EgoX vector."""
@@ -58,7 +60,8 @@ def collect(
     with ``retarget_hand`` (the human only), the kept episodes' fingertips also retargeted to that robot's hand.
 
     Returns counts: ``kept``, ``attempts``, ``successes`` and ``frames``. Raises if fewer than ``episodes``
-    episodes could be kept within ``max_attempts`` (default ``3 * episodes``).
+    episodes could be kept within ``max_attempts`` (default ``DEFAULT_ATTEMPTS_PER_EPISODE * episodes``), so the
+    seeds used lie in ``[seed, seed + max_attempts)``; ``meta/egox.json`` records ``max_attempts`` with the seed.
     """
     from lerobot_egox.dataset_writer import EgoXDatasetWriter
     from lerobot_egox.envs.egox_env import EgoXEnv
@@ -76,9 +79,10 @@ def collect(
     state_sizes = spec.slot_sizes(layout.STATE_KEY)
     action_sizes = spec.slot_sizes(layout.ACTION_KEY)
     steps = max_steps or simulated_task(task).episode_steps
-    max_attempts = max_attempts or 3 * episodes
+    max_attempts = max_attempts or DEFAULT_ATTEMPTS_PER_EPISODE * episodes
     counts = {"kept": 0, "attempts": 0, "successes": 0, "frames": 0}
     settings = {"embodiment": embodiment, "task": task, "variant": variant, "seed": seed, "keep_failed": keep_failed}
+    settings["max_attempts"] = max_attempts
     settings |= retarget_settings(retarget_hand)
     writer = EgoXDatasetWriter(root, repo_id=repo_id, image_size=image_size, source="egox-collect", settings=settings)
     bar = tqdm(total=episodes, desc=f"{embodiment}/{task}/{variant}", unit="episode", disable=not progress)
@@ -150,7 +154,13 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also keep episodes the expert did not solve",
     )
-    add_flag(parser, "--max_attempts", deprecated="--max-attempts", type=int, help="default: 3 x --episodes")
+    add_flag(
+        parser,
+        "--max_attempts",
+        deprecated="--max-attempts",
+        type=int,
+        help=f"default: {DEFAULT_ATTEMPTS_PER_EPISODE} x --episodes",
+    )
     add_flag(parser, "--max_steps", deprecated="--max-steps", type=int, help="default: the task's episode length")
     parser.add_argument(
         "--retarget_hand",

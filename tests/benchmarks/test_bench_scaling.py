@@ -146,6 +146,13 @@ def test_the_data_env_is_read_from_its_egox_collect_settings_and_must_leave_the_
     late = _egox_record(tmp_path / "late", [{"source": "egox-collect", "settings": collect | {"seed": 99_866}}])
     with pytest.raises(SystemExit, match=r"late/meta/egox.json: the demos' seeds \(99866 up to 100000\)"):
         bench_scaling.data_env(late, episodes=45)
+    budget = collect | {"seed": 99_000, "max_attempts": 1_000}  # the run's recorded attempts, not the default's
+    assert bench_scaling.data_env(
+        _egox_record(tmp_path / "budget", [{"source": "egox-collect", "settings": budget}]), episodes=45
+    )["collect_seeds"] == [99_000, 99_999]
+    more = _egox_record(tmp_path / "more", [{"source": "egox-collect", "settings": budget | {"max_attempts": 1_001}}])
+    with pytest.raises(SystemExit, match=r"more/meta/egox.json: the demos' seeds \(99000 up to 100000\)"):
+        bench_scaling.data_env(more, episodes=45)
     mixed = [{"source": "egox-collect", "settings": collect}, {"source": "egodex", "settings": {}}]
     with pytest.raises(SystemExit, match=r"mixed/meta/egox.json: .*found sources \['egox-collect', 'egodex'\]"):
         bench_scaling.data_env(_egox_record(tmp_path / "mixed", mixed), episodes=45)

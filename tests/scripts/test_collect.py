@@ -1,3 +1,4 @@
+import json
 import re
 import subprocess
 import sys
@@ -5,7 +6,7 @@ import sys
 import pytest
 
 from lerobot_egox import layout
-from lerobot_egox.scripts.collect import collect, main
+from lerobot_egox.scripts.collect import DEFAULT_ATTEMPTS_PER_EPISODE, collect, main
 from lerobot_egox.scripts.flags import deprecation_note
 from lerobot_egox.validation import validate_dataset
 
@@ -53,12 +54,13 @@ def test_successful_expert_episode_is_kept(tmp_path):
     counts = collect(root, "xarm7", "sort", episodes=1, seed=1, progress=False)
     assert counts["kept"] == 1 and counts["successes"] == 1 and counts["frames"] > 50
     assert validate_dataset(root) == []
+    settings = json.loads((root / "meta" / "egox.json").read_text())["sources"][0]["settings"]
+    assert settings["seed"] == 1 and settings["max_attempts"] == DEFAULT_ATTEMPTS_PER_EPISODE  # the seeds it may use
 
 
 def test_retarget_hand_writes_the_human_fingertips_as_the_robot_hand_joints(tmp_path):
     """The kept episode's ee_joints are the retargeting of its own stored fingertips, valid on the robot hand's
     joints only, and the settings name the hand."""
-    import json
 
     import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
