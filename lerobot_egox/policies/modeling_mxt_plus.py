@@ -580,6 +580,12 @@ class MXTPlusPolicy(PreTrainedPolicy):
         self.teachers.eval()
         return self
 
+    def _to_eval(self) -> None:
+        """Eval mode for inference; a no-op when already there (``eval()`` walks every submodule: about 1 ms, a fifth
+        of a chunk's inference at batch 1)."""
+        if self.training:
+            self.eval()
+
     def reset(self) -> None:
         if self.config.temporal_ensemble_coeff is not None:
             self.temporal_ensembler = ACTTemporalEnsembler(self.config.temporal_ensemble_coeff, self.config.chunk_size)
@@ -698,7 +704,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Unnormalised action chunks (B, chunk, 57); runs tokenizers, trunk and action experts only."""
-        self.eval()
+        self._to_eval()
         hidden, groups = self._encode_batch(batch)
         out = hidden.new_zeros(hidden.shape[0], self.config.chunk_size, layout.ACTION.size)
         for name, rows in groups:
@@ -717,7 +723,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """One action per env (B, 57) from an action queue (or temporal ensembling)."""
-        self.eval()
+        self._to_eval()
         if self.config.temporal_ensemble_coeff is not None:
             return self.temporal_ensembler.update(self.predict_action_chunk(batch))
         if not self._action_queue:
@@ -997,7 +1003,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
         the dreaming target of each current frame itself (B, d), as the dreaming loss compares them; a rollout
         compares the dream of step t at offset k with the target of step t + k. None when the embodiment has no
         dreaming expert (MXT, ``dreaming=false``)."""
-        self.eval()
+        self._to_eval()
         hidden, groups = self._encode_batch(batch)
         if len(groups) != 1:
             raise ValueError(f"dream() takes a batch of one embodiment, got {[name for name, _ in groups]}")

@@ -136,6 +136,24 @@ def test_eval_style_inputs_give_the_training_style_answer(policy, batch):
         torch.testing.assert_close(policy.select_action(eval_batch), chunk[:, step], atol=ATOL, rtol=0)
 
 
+def test_inference_from_training_mode_runs_in_eval_mode(policy, batch):
+    """A policy left in training mode (dropout, random shift) predicts, acts and dreams as in eval mode, and is in
+    eval mode afterwards, every submodule with it."""
+    expected = policy.eval().predict_action_chunk(batch)
+    one_embodiment = _rows(batch, (_ids(batch) == _ids(batch)[0]).nonzero().squeeze(1))
+    for infer, inputs in (
+        (policy.predict_action_chunk, batch),
+        (policy.select_action, batch),
+        (policy.dream, one_embodiment),
+    ):
+        policy.train()
+        infer(inputs)
+        assert not any(module.training for module in policy.modules()), infer.__name__
+    policy.reset()
+    policy.train()
+    torch.testing.assert_close(policy.predict_action_chunk(batch), expected, atol=ATOL, rtol=0)
+
+
 def test_actions_are_unnormalised_with_the_embodiments_statistics(policy, batch, two_embodiment_dataset):
     """A prediction of exactly 0 (normalised) comes out as the embodiment's valid-only action mean."""
     stats = dataset_meta(two_embodiment_dataset).stats
