@@ -87,7 +87,9 @@ class MXTPlusConfig(PreTrainedConfig):
     valid in that sample, of each slot's masked L1 (``action_loss_weights`` maps a slot name ``right_ee_pose`` or
     ``<embodiment>.<slot>`` to its weight, default 1), so its scale does not grow with an embodiment's number of
     slots; the dreaming loss is added with ``dream_loss_weight`` (per embodiment: ``dream_loss_weights``). The batch
-    loss is the mean over samples of each sample's loss times its embodiment's mixture weight, proportional to
+    loss is the mean over samples of each sample's action loss weighted by its embodiment's mixture weight (sum of
+    weight times loss over sum of weights), plus that mean of the dreaming losses over the samples with a valid dream
+    offset; the mixture weight is proportional to
     ``frames_e ** -mixture_balance`` and averaging 1 over the training dataset's frames: ``mixture_balance`` 0 weighs
     every frame alike (LeRobot samples frames uniformly), 1 weighs every embodiment alike whatever its number of
     frames. ``embodiment_loss_weights`` multiplies on top.
@@ -161,8 +163,7 @@ class MXTPlusConfig(PreTrainedConfig):
     # Embodiments with tokenizers and experts; filled from the training dataset's per-embodiment statistics, and
     # extended when finetuning on a dataset with a new embodiment.
     embodiments: list[str] = field(default_factory=list)
-    # Action loss weight per slot, keyed by slot (right_ee_pose) or <embodiment>.<slot>; unlisted slots weigh 1
-    # .
+    # Action loss weight per slot, keyed by slot (right_ee_pose) or <embodiment>.<slot>; unlisted slots weigh 1.
     action_loss_weights: dict[str, float] = field(default_factory=dict)
     # Balance of the training mixture across embodiments: 0 weighs every frame alike, 1 every embodiment alike
     # whatever its number of frames.
@@ -284,6 +285,12 @@ class MXTPlusConfig(PreTrainedConfig):
             raise ValueError(f"dream_target must be one of {DREAM_TARGETS}, got {self.dream_target!r}")
         if set(self.dream_loss_weights) - set(EMBODIMENTS):
             raise ValueError(f"dream_loss_weights keys must be embodiments of {sorted(EMBODIMENTS)}")
+        if self.dream_target == "state" and not set(self.dream_sources) & set(DREAM_STATE_SOURCES):
+            raise ValueError(
+                f"dream_target=state dreams the future joint state of dream_sources' joint slots "
+                f"{list(DREAM_STATE_SOURCES)}, and {self.dream_sources} has none, so no embodiment would dream; add "
+                "one, or use --policy.dream_target=latent"
+            )
         if self.dream_target == "latent" and not self.embodiment_token:
             raise ValueError(
                 "latent dreaming needs embodiment_token=true: the student embodiment tokenizer A_e, whose EMA copy "

@@ -199,7 +199,8 @@ class EmbodimentTokenizer(nn.Module):
     Each source is flattened with its position kept (the image feature map pooled to :data:`DREAM_IMAGE_GRID`, a
     joint slot's per-dimension features with invalid dimensions zeroed) and projected by its own linear map, whose
     per-position weights play the role of the positional features ``r_m``; the projections are summed and an MLP
-    gives the latent. A source with no valid dimension contributes nothing.
+    gives the latent. A source with no valid dimension contributes what all-zero features would: its projection's
+    bias, the same for every such sample.
     """
 
     def __init__(self, source_sizes: dict[str, int], dim: int) -> None:
@@ -237,7 +238,7 @@ class LatentCenter(nn.Module):
         if latents.shape[0] == 0:
             return
         batch_mean = latents.mean(0)
-        # torch.where, not a Python branch on the flag: no host synchronisation in the training step.
+        # torch.where, not a Python branch on the flag: no host synchronisation of its own.
         moved = momentum * self.mean + (1.0 - momentum) * batch_mean
         self.mean.copy_(torch.where(self.initialised, moved, batch_mean))
         self.initialised.fill_(True)
@@ -261,11 +262,21 @@ class EmbodimentNormalizer(nn.Module):
         self.register_buffer("has_stats", torch.zeros((), dtype=torch.bool))
 
     def set_stats(self, stats: dict, embodiment: str) -> None:
+        """Take ``embodiment``'s valid-only state and action statistics from a dataset's ``stats``."""
         for key, prefix in ((layout.STATE_KEY, "state"), (layout.ACTION_KEY, "action")):
             values = valid_stats(stats, key, embodiment)
             getattr(self, f"{prefix}_mean").copy_(torch.as_tensor(values["mean"]))
             getattr(self, f"{prefix}_std").copy_(torch.as_tensor(values["std"]))
         self.has_stats.fill_(True)
+
+    def normalize_state(self, state: Tensor, mask: Tensor) -> Tensor:
+        """Normalised ``observation.state`` (..., 105) with its masked dimensions 0."""
+        return (state - self.state_mean) / self.state_std * mask
+
+
+def _float_images(images: Tensor) -> Tensor:
+    """Images in [0, 1]: uint8 frames divided by 255, float ones (LeRobot's) as they are."""
+    return images.float() / 255.0 if images.dtype == torch.uint8 else images
 
 
 class EmbodimentModules(nn.Module):
@@ -674,12 +685,12 @@ class MXTPlusPolicy(PreTrainedPolicy):
         if not bool(norm.has_stats):
             raise ValueError(f"{self.name} has no statistics for embodiment {name!r}: build it from its dataset")
         images = self._take(_current(batch[layout.IMAGE_KEY], 3), rows)
-        images = images.float() / 255.0 if images.dtype == torch.uint8 else images
+        images = _float_images(images)
         if self.training and self.config.image_augmentation == "random_shift":
             images = random_shift(images, self.config.random_shift_pixels)
         mask = self._take(_current(batch[layout.STATE_MASK_KEY], 1), rows)
         state = self._take(_current(batch[layout.STATE_KEY], 1), rows)
-        state = (state - norm.state_mean) / norm.state_std * mask
+        state = norm.normalize_state(state, mask)
         return images, state, mask
 
     def _encode_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, list[tuple[str, Tensor | None]]]:
@@ -825,7 +836,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
         norm = mods.normalizer
         state = self._future(batch[layout.STATE_KEY], rows, chosen)
         mask = self._future(batch[layout.STATE_MASK_KEY], rows, chosen)
-        state = (state - norm.state_mean) / norm.state_std * mask
+        state = norm.normalize_state(state, mask)
         n, k = state.shape[:2]
         if self.config.dream_target == "state":
             parts = [_slot(state, mask, s, mods.state_slots[s])[0] for s in mods.dream_state_slots()]
@@ -835,7 +846,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
             image_map = None
             if DREAM_IMAGE_SOURCE in mods.dream_sources:
                 images = self._future(batch[layout.IMAGE_KEY], rows, chosen).flatten(0, 1)
-                images = images.float() / 255.0 if images.dtype == torch.uint8 else images
+                images = _float_images(images)
                 image_map = teacher["image_encoder"](images)
             sources: dict[str, tuple[Tensor, Tensor | None]] = {DREAM_IMAGE_SOURCE: (image_map, None)}
             slots = mods.dream_state_slots()

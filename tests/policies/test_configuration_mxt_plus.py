@@ -58,6 +58,7 @@ def test_dreaming_loads_future_observations_and_mxt_does_not():
         ("mxt_plus", {"n_action_steps": 40}, "exceeds chunk_size"),
         ("mxt_plus", {"temporal_ensemble_coeff": 0.01}, "n_action_steps=1"),
         ("mxt_plus", {"embodiment_token": False}, "latent dreaming needs embodiment_token=true"),
+        ("mxt_plus", {"dream_target": "state", "dream_sources": ["image"]}, "no embodiment would dream"),
         ("mxt_plus", {"image_augmentation": "mixup"}, "image_augmentation"),
         ("mxt_plus", {"random_shift_pixels": -1}, "random_shift_pixels"),
         ("mxt_plus", {"mixture_balance": 1.5}, "mixture_balance"),

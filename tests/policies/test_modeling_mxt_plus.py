@@ -154,8 +154,8 @@ def test_inference_from_training_mode_runs_in_eval_mode(policy, batch):
     torch.testing.assert_close(policy.predict_action_chunk(batch), expected, atol=ATOL, rtol=0)
 
 
-def test_actions_are_unnormalised_with_the_embodiments_statistics(policy, batch, two_embodiment_dataset):
-    """A prediction of exactly 0 (normalised) comes out as the embodiment's valid-only action mean."""
+def test_each_embodiments_normaliser_holds_its_valid_only_action_statistics(policy, batch, two_embodiment_dataset):
+    """The action mean and std each embodiment un-normalises with are its own valid-only statistics."""
     stats = dataset_meta(two_embodiment_dataset).stats
     for name in ("xarm7", "g1"):
         modules = policy.embodiment_modules[name]
@@ -421,6 +421,32 @@ def test_dream_loss_is_masked_past_the_episode_end(two_embodiment_dataset):
     changed = {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}
     changed[layout.IMAGE_KEY][:, 2] = torch.rand_like(changed[layout.IMAGE_KEY][:, 2])
     assert not torch.allclose(policy.forward(changed, reduction="none")[0], policy.forward(batch, reduction="none")[0])
+
+
+def test_the_dreaming_centre_moves_with_the_unpadded_offsets_only(two_embodiment_dataset):
+    """A training step's teacher latents of frames past the episode end do not move the running centre; those of the
+    frames inside it do."""
+    policy = build_policy(two_embodiment_dataset)
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    padded = {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}
+    for key in (f"{layout.STATE_KEY}_is_pad", f"{layout.IMAGE_KEY}_is_pad"):
+        padded[key][:, 2] = True  # the last offset lies past the episode end for every sample
+
+    def centres_after_a_step(inputs: dict, offset: int | None = None) -> dict:
+        if offset is not None:  # another future frame at that offset
+            inputs = {k: v.clone() for k, v in inputs.items()}
+            inputs[layout.STATE_KEY][:, offset] += 10.0 * torch.randn_like(inputs[layout.STATE_KEY][:, offset])
+            inputs[layout.IMAGE_KEY][:, offset] = torch.rand_like(inputs[layout.IMAGE_KEY][:, offset])
+        fresh = build_policy(two_embodiment_dataset).train()  # the same initial weights each time
+        fresh.forward(inputs)
+        return {name: center.mean for name, center in fresh.dream_centers.items()}
+
+    reference = centres_after_a_step(padded)
+    assert set(reference) == {"xarm7", "g1"}
+    for name, mean in centres_after_a_step(padded, offset=2).items():
+        torch.testing.assert_close(mean, reference[name], atol=ATOL, rtol=0)
+    for name, mean in centres_after_a_step(padded, offset=1).items():
+        assert not torch.allclose(mean, reference[name], atol=1e-4), name
 
 
 def test_raw_state_dream_mode_trains(two_embodiment_dataset):
@@ -835,17 +861,20 @@ def test_actions_are_unnormalised_with_the_embodiment_statistics(two_embodiment_
 
 
 def test_states_are_normalised_with_the_embodiment_statistics(policy, batch):
-    """Shifting valid state dims and the embodiment's state mean alike leaves the output unchanged; shifting the
-    state alone does not (red if the state were fed unnormalised)."""
+    """Shifting each embodiment's valid state dims and its own state mean alike (a different shift per embodiment)
+    leaves the output unchanged; shifting the state alone does not (red if the state were fed unnormalised, or
+    normalised with another embodiment's statistics)."""
     reference = policy.predict_action_chunk(batch)
     shifted = {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}
-    shift = 0.3 * torch.ones(layout.STATE.size)
-    shifted[layout.STATE_KEY] = shifted[layout.STATE_KEY] + shift * shifted[layout.STATE_MASK_KEY]
+    shifts = {"xarm7": 0.3 * torch.ones(layout.STATE.size), "g1": -0.7 * torch.ones(layout.STATE.size)}
+    for emb_id, name in ((1, "g1"), (3, "xarm7")):
+        rows = _ids(batch) == emb_id
+        shifted[layout.STATE_KEY][rows] += shifts[name] * shifted[layout.STATE_MASK_KEY][rows]
     assert not torch.allclose(policy.predict_action_chunk(shifted), reference, atol=1e-3)
     means = {name: mods.normalizer.state_mean.clone() for name, mods in policy.embodiment_modules.items()}
     try:
-        for mods in policy.embodiment_modules.values():
-            mods.normalizer.state_mean.add_(shift)
+        for name, mods in policy.embodiment_modules.items():
+            mods.normalizer.state_mean.add_(shifts[name])
         torch.testing.assert_close(policy.predict_action_chunk(shifted), reference, atol=ATOL, rtol=0)
     finally:
         for name, mods in policy.embodiment_modules.items():
