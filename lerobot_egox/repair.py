@@ -9,25 +9,14 @@ conversion sources cannot be recovered once the file is gone (see :mod:`lerobot_
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from pathlib import Path
 
 from lerobot_egox import layout
+from lerobot_egox.atomic_files import write_text_atomically
 from lerobot_egox.egox_meta import build_egox_meta, embodiment_counts, image_size, read_data_tables, recorded_sources
 from lerobot_egox.errors import EgoXDataError
 from lerobot_egox.statistics import embodiment_stats
 from lerobot_egox.validation import INFO_FILE, STATS_FILE, Violation, validate_dataset
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    """Replace ``path`` with ``text`` in one rename, so an interruption leaves the old file or the new one."""
-    partial = path.with_name(f".{path.name}.partial-{uuid.uuid4().hex[:8]}")
-    try:
-        partial.write_text(text)
-        os.replace(partial, path)
-    finally:
-        partial.unlink(missing_ok=True)
 
 
 def write_derived_meta(root: str | Path, sources: list[dict]) -> None:
@@ -42,8 +31,8 @@ def write_derived_meta(root: str | Path, sources: list[dict]) -> None:
     stats |= embodiment_stats(tables)
     info = json.loads((root / INFO_FILE).read_text())
     meta = build_egox_meta(image_size(info), embodiment_counts(tables), sources)
-    _write_atomically(root / STATS_FILE, json.dumps(serialize_dict(stats), indent=4))
-    _write_atomically(root / layout.EGOX_META_FILE, json.dumps(meta, indent=2))
+    write_text_atomically(root / STATS_FILE, json.dumps(serialize_dict(stats), indent=4))
+    write_text_atomically(root / layout.EGOX_META_FILE, json.dumps(meta, indent=2))
 
 
 def blocking_violations(violations: list[Violation]) -> list[Violation]:

@@ -147,6 +147,11 @@ class Plan:
         """The same plan on other targets."""
         return replace(self, targets=targets)
 
+    def collect_seeds(self) -> tuple[int, int]:
+        """The first and last seed any collection of the plan may reset with (``--max_attempts`` of the largest)."""
+        demos = max(self.target_demos, self.pretrain_demos)
+        return COLLECT_SEED, COLLECT_SEED + COLLECT_ATTEMPTS_PER_DEMO * demos - 1
+
     def episode_steps(self, task: str, *, evaluation: bool) -> int:
         """Frames of one episode (the task's length unless the plan cuts it)."""
         cut = self.eval_episode_length if evaluation else self.collect_max_steps

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
 from scipy import stats
 
+from lerobot_egox.atomic_files import copy_atomically, write_text_atomically
 from lerobot_egox.experiment.plans import EVAL_SEED, METHODS
-from lerobot_egox.experiment.runner import stage_record
+from lerobot_egox.experiment.runner import stage_record, stale_inputs
 from lerobot_egox.experiment.stages import CHECKPOINT, Stage
 
 CONFIDENCE = 0.95
@@ -116,7 +116,8 @@ def pooled_means(rows: Sequence[dict], methods: Sequence[str], comparison: str) 
 
 
 def upstream_codes(stage: Stage, stages: dict[str, Stage], root: Path) -> list[dict | None]:
-    """The distinct code fingerprints recorded by ``stage`` and every stage it depends on (``None``: not recorded)."""
+    """The distinct code fingerprints recorded by ``stage`` and every stage it depends on, each attempt of a resumed
+    training included (``None``: not recorded)."""
     codes: list[dict | None] = []
     pending, seen = [stage.name], set()
     while pending:
@@ -125,8 +126,9 @@ def upstream_codes(stage: Stage, stages: dict[str, Stage], root: Path) -> list[d
             continue
         seen.add(name)
         record = stage_record(stages[name], root) or {}
-        if record.get("code") not in codes:
-            codes.append(record.get("code"))
+        for code in record.get("attempts", [record.get("code")]):
+            if code not in codes:
+                codes.append(code)
         pending += stages[name].inputs
     return codes
 
@@ -143,15 +145,16 @@ def evaluated_checkpoint(policy: Stage, root: Path) -> tuple[str, int]:
 
 
 def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
-    """The results row of a done eval stage; its rollout video is copied to ``<root>/videos``. An evaluation that
-    finished before its training did (a training run again after it) is refused."""
+    """The results row of a done eval stage; its rollout video is copied to ``<root>/videos``. An evaluation whose
+    inputs changed after it (a training, its pretraining or their data made again: :func:`runner.stale_inputs`) is
+    refused."""
     summary, videos = eval_summary(root / stage.output / "eval_info.json")
     policy = stages[stage.inputs[0]]
-    trained, evaluated = stage_record(policy, root), stage_record(stage, root)
-    if trained is None or trained["finished"] > evaluated["finished"]:
+    stale = stale_inputs(stage, root, stages)
+    if stale:
         raise ValueError(
-            f"{stage.name} ({stage.directory}) evaluated {policy.name} before that training was done; "
-            f"delete {stage.directory} and run again to evaluate the finished training"
+            f"{stage.name} ({stage.directory}) was made before {', '.join(stale)} (or what it was made from) was made "
+            "again; run egox-experiment again to remake it"
         )
     checkpoint, step = evaluated_checkpoint(policy, root)
     info = stage.info
@@ -171,7 +174,7 @@ def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
         if source.is_file():
             target = Path(VIDEOS_DIR) / f"{info['embodiment']}_{info['task']}_{info['variant']}_{info['method']}.mp4"
             (root / VIDEOS_DIR).mkdir(exist_ok=True)
-            shutil.copyfile(source, root / target)
+            copy_atomically(source, root / target)
             row["video"] = target.as_posix()
     return row
 
@@ -233,9 +236,9 @@ def means_table(means: Sequence[dict]) -> str:
 def write_results(rows: Sequence[dict], root: Path, header: str, means: Sequence[dict] = ()) -> None:
     """``results.json`` (the rows), ``means.json`` (the pooled means) and ``results.md`` (``header``, the table and,
     when there are any, the pooled means)."""
-    (root / "results.json").write_text(json.dumps(list(rows), indent=2) + "\n")
-    (root / "means.json").write_text(json.dumps(list(means), indent=2) + "\n")
+    write_text_atomically(root / "results.json", json.dumps(list(rows), indent=2) + "\n")
+    write_text_atomically(root / "means.json", json.dumps(list(means), indent=2) + "\n")
     text = header.rstrip() + "\n\n" + markdown_table(rows)
     if means:
         text += "\nPooled over the targets that every method of a comparison was evaluated on:\n\n" + means_table(means)
-    (root / "results.md").write_text(text)
+    write_text_atomically(root / "results.md", text)

@@ -1,10 +1,11 @@
 """Running stages in a run folder: skip the done ones, resume interrupted trainings, show progress with an ETA.
 
 A stage is done when ``<stage folder>/stage.json`` holds its key; that record is written only after the command
-succeeded, with the fingerprint of the code that ran it. A train stage with a checkpoint continues with LeRobot's
-``--resume=true``; any other unfinished stage starts again from an empty folder (``egox-merge`` and ``lerobot-eval``
-refuse an existing output). A stage runs only once its inputs are done, and one process at a time runs the stages of
-a folder (``run_folder_lock``).
+succeeded, with the fingerprint of the code that ran it (and of every earlier attempt a resumed training continued).
+A done stage is stale when one of its inputs was made again after it, or is gone, or is stale itself; a stale stage
+is made again. A train stage with a checkpoint continues with LeRobot's ``--resume=true``; any other unfinished stage
+starts again from an empty folder (``egox-merge`` and ``lerobot-eval`` refuse an existing output). A stage runs only
+once its inputs are done, and one process at a time runs the stages of a folder (``run_folder_lock``).
 """
 
 from __future__ import annotations
@@ -17,20 +18,22 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
 from tqdm import tqdm
 
+from lerobot_egox.atomic_files import write_text_atomically
 from lerobot_egox.commands import CommandError, lerobot_resume_command, run_command
 from lerobot_egox.experiment.provenance import code_fingerprint, describe_fingerprint
 from lerobot_egox.experiment.stages import CHECKPOINT, Stage
 
 RECORD_NAME = "stage.json"
+ATTEMPTS_NAME = "attempts.json"  # the code fingerprint of each run of a stage's command into its folder, in order
 LOG_NAME = "log.txt"
 LOCK_NAME = ".egox-experiment.lock"
-DONE, RESUMABLE, PENDING = "done", "resumable", "pending"
+DONE, STALE, RESUMABLE, PENDING = "done", "stale", "resumable", "pending"
 
 
 class RunFolderBusy(RuntimeError):
@@ -73,18 +76,31 @@ def stage_record(stage: Stage, root: Path) -> dict | None:
     return value if value.get("key") == stage.key else None
 
 
-def stage_status(stage: Stage, root: Path) -> str:
-    """``done`` (recorded with this key), ``resumable`` (a train stage with a checkpoint) or ``pending``."""
+def stale_inputs(stage: Stage, root: Path, plan: Mapping[str, Stage]) -> list[str]:
+    """The inputs of a done ``stage`` that are not what it was made from: not done (deleted, or made with another
+    key), stale themselves, or finished after it (made again). ``plan`` maps stage names to stages."""
+    finished = stage_record(stage, root)["finished"]
+    stale = []
+    for name in stage.inputs:
+        record = stage_record(plan[name], root)
+        if record is None or record["finished"] > finished or stale_inputs(plan[name], root, plan):
+            stale.append(name)
+    return stale
+
+
+def stage_status(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None) -> str:
+    """``done`` (recorded with this key), ``stale`` (done, but an input changed since: see :func:`stale_inputs`,
+    checked when ``plan`` is given), ``resumable`` (a train stage with a checkpoint) or ``pending``."""
     if stage_record(stage, root) is not None:
-        return DONE
+        return STALE if plan is not None and stale_inputs(stage, root, plan) else DONE
     if stage.kind == "train" and (root / stage.output / CHECKPOINT / "train_config.json").is_file():
         return RESUMABLE
     return PENDING
 
 
-def stage_command(stage: Stage, root: Path) -> list[str]:
+def stage_command(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None) -> list[str]:
     """The command that brings ``stage`` to done from its current state."""
-    if stage_status(stage, root) == RESUMABLE:
+    if stage_status(stage, root, plan) == RESUMABLE:
         return lerobot_resume_command(stage.output)
     return list(stage.command)
 
@@ -96,29 +112,37 @@ def format_duration(seconds: float) -> str:
 
 def describe(stages: Sequence[Stage], root: Path) -> str:
     """The dry run: every stage with its status, estimated time and command, and the total still to run."""
-    lines, pending = [], 0.0
+    lines, pending, done, plan = [], 0.0, 0, {stage.name: stage for stage in stages}
     for stage in stages:
-        status = stage_status(stage, root)
+        status = stage_status(stage, root, plan)
+        done += status == DONE
         if status != DONE:
             pending += stage.estimate_s
         lines.append(f"{status:9s} {format_duration(stage.estimate_s):>7s}  {stage.name}  [{stage.directory}]")
-        command = stage_command(stage, root)
+        command = stage_command(stage, root, plan)
         lines.append("          $ " + " ".join([Path(command[0]).name, *command[1:]]))
-    done = sum(stage_status(s, root) == DONE for s in stages)
     lines.append(
         f"{len(stages)} stages, {done} done; estimated time for the rest on this machine: {format_duration(pending)}"
     )
     return "\n".join(lines)
 
 
-def run_stage(stage: Stage, root: Path) -> float:
-    """Run one stage to done in ``root``; returns its wall time in seconds."""
+def run_stage(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None) -> float:
+    """Run one stage to done in ``root`` (a stale one, see :func:`stale_inputs`, from an empty folder); returns its
+    wall time in seconds."""
     folder = root / stage.directory
-    command = stage_command(stage, root)
-    if stage_status(stage, root) == PENDING:
+    command = stage_command(stage, root, plan)
+    attempts_path = folder / ATTEMPTS_NAME
+    if stage_status(stage, root, plan) == RESUMABLE:
+        # a checkpoint without attempts.json was made by code that did not record itself
+        attempts = json.loads(attempts_path.read_text()) if attempts_path.is_file() else [None]
+    else:
         shutil.rmtree(folder, ignore_errors=True)
+        attempts = []
     folder.mkdir(parents=True, exist_ok=True)
     code = code_fingerprint()  # the code the stage's tool is about to import
+    attempts.append(code)
+    write_text_atomically(attempts_path, json.dumps(attempts, indent=2))
     start = time.monotonic()
     try:
         run_command(command, log=folder / LOG_NAME, cwd=root, env=stage.env)
@@ -135,10 +159,9 @@ def run_stage(stage: Stage, root: Path) -> float:
         "estimate_s": round(stage.estimate_s, 1),
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),
         "code": code,
+        "attempts": attempts,  # every run of the command into this folder, the last one ``code``
     }
-    partial = folder / (RECORD_NAME + ".partial")
-    partial.write_text(json.dumps(record, indent=2))
-    partial.replace(folder / RECORD_NAME)
+    write_text_atomically(folder / RECORD_NAME, json.dumps(record, indent=2))
     return seconds
 
 
@@ -173,7 +196,7 @@ def run_stages(
         raise ValueError(
             f"inputs {unknown} are not among the stages given; pass every stage of the plan as plan_stages"
         )
-    todo = [stage for stage in stages if stage_status(stage, root) != DONE]
+    todo = [stage for stage in stages if stage_status(stage, root, by_name) != DONE]
     budget_s = None if max_hours is None else max_hours * 3600.0
     bar = tqdm(
         total=round(sum(stage.estimate_s for stage in todo)),
@@ -194,7 +217,7 @@ def run_stages(
     ran: list[Stage] = []
     start = time.monotonic()
     for index, stage in enumerate(todo):
-        waiting = [name for name in stage.inputs if stage_status(by_name[name], root) != DONE]
+        waiting = [name for name in stage.inputs if stage_status(by_name[name], root, by_name) != DONE]
         if waiting:
             bar.write(f"skipped {stage.name}: its inputs {', '.join(waiting)} are not done")
             bar.update(round(stage.estimate_s))
@@ -207,7 +230,7 @@ def run_stages(
             )
             break
         bar.set_postfix_str(f"{index + 1}/{len(todo)} {stage.name}")
-        seconds = run_stage(stage, root)
+        seconds = run_stage(stage, root, by_name)
         bar.update(round(stage.estimate_s))
         bar.write(f"done {stage.name} in {format_duration(seconds)} (estimated {format_duration(stage.estimate_s)})")
         ran.append(stage)

@@ -99,9 +99,9 @@ def build_stages(plan: Plan) -> list[Stage]:
     policy evaluated in every variant. The order serves one cell at a time (``cells_first``), so that a run
     stopped by ``--max_hours`` or a kill leaves finished cells and at most one unfinished one.
     """
-    highest_collect_seed = COLLECT_SEED + COLLECT_ATTEMPTS_PER_DEMO * max(plan.target_demos, plan.pretrain_demos)
-    if highest_collect_seed > EVAL_SEED:
-        raise ValueError(f"collection seeds reach {highest_collect_seed}, past the evaluation seed {EVAL_SEED}")
+    last_collect_seed = plan.collect_seeds()[1]
+    if last_collect_seed >= EVAL_SEED:
+        raise ValueError(f"collection seeds reach {last_collect_seed}, the evaluation seeds start at {EVAL_SEED}")
     graph = _Graph()
 
     def collect(embodiment: str, task: str, demos: int) -> Stage:

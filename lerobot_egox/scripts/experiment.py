@@ -2,8 +2,9 @@
 
 Demos come from ``egox-collect``, mixtures from ``egox-merge``, every training from ``lerobot-train`` and every
 evaluation from ``lerobot-eval``, each run as a subprocess in DIR. Each stage is cached under DIR by a key of its
-command and its inputs' keys and skipped when done; a killed run resumes (trainings from their last checkpoint).
-Outputs: DIR/results.json, DIR/results.md, DIR/fig3.png, DIR/fig4.png and DIR/videos/. See docs/experiments.md.
+command and its inputs' keys and skipped when done (and made again when an input was made again after it); a killed
+run resumes (trainings from their last checkpoint). Outputs: DIR/results.json, DIR/results.md, DIR/means.json,
+DIR/plan.json, DIR/fig3.png, DIR/fig4.png and DIR/videos/. See docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -14,11 +15,10 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
+from lerobot_egox.atomic_files import write_text_atomically
 from lerobot_egox.commands import CommandError
 from lerobot_egox.experiment.figures import POOLED_LABEL, plot_methods
 from lerobot_egox.experiment.plans import (
-    COLLECT_ATTEMPTS_PER_DEMO,
-    COLLECT_SEED,
     EVAL_SEED,
     FIG3_METHODS,
     FIG4_METHODS,
@@ -36,9 +36,8 @@ from lerobot_egox.scripts.flags import add_flag
 
 def seeds_record(plan: Plan) -> dict:
     """The seeds of a run: collection, training and evaluation (disjoint collection and evaluation ranges)."""
-    demos = max(plan.target_demos, plan.pretrain_demos)
     return {
-        "collect": [COLLECT_SEED, COLLECT_SEED + COLLECT_ATTEMPTS_PER_DEMO * demos - 1],
+        "collect": list(plan.collect_seeds()),
         "train": TRAIN_SEED,
         "eval": [EVAL_SEED, EVAL_SEED + plan.eval_episodes - 1],
     }
@@ -51,7 +50,7 @@ def write_plan_record(plan: Plan, stages: list[Stage], root: Path) -> None:
         "code": code_fingerprint(),
         "stages": [{"name": s.name, "key": s.key, "directory": s.directory} for s in stages],
     }
-    (root / "plan.json").write_text(json.dumps(record, indent=2) + "\n")
+    write_text_atomically(root / "plan.json", json.dumps(record, indent=2) + "\n")
 
 
 def check_report_folder(plan: Plan, root: Path) -> None:
@@ -73,7 +72,8 @@ def report(plan: Plan, stages: list[Stage], root: Path) -> list[dict]:
     rows = collect_rows(stages, root)
     seeds = seeds_record(plan)
     evals = [s for s in stages if s.kind == "eval"]
-    missing = [s.name for s in evals if stage_status(s, root) != DONE]
+    plan_stages = {s.name: s for s in stages}
+    missing = [s.name for s in evals if stage_status(s, root, plan_stages) != DONE]
     header = (
         f"# egox-experiment, plan `{plan.name}`\n\n{plan.description}.\n\n"
         f"Targets: {', '.join(str(t) for t in plan.targets)}. "

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import pytest
@@ -116,7 +117,24 @@ def test_a_row_names_the_checkpoint_and_step_it_evaluated_and_the_code_of_its_st
 
 def test_an_evaluation_made_before_its_training_finished_is_refused(tmp_path):
     stages = trained_and_evaluated(tmp_path, "2026-12-16T12:00:00+00:00", "2026-12-16T11:00:00+00:00")
-    with pytest.raises(ValueError, match=r"eval/act/z1_scoop/id \(eval/act-b\) evaluated train/act/z1_scoop before"):
+    with pytest.raises(ValueError, match=r"eval/act/z1_scoop/id \(eval/act-b\) was made before train/act/z1_scoop"):
+        collect_rows(stages, tmp_path)
+
+
+def test_an_evaluation_whose_training_data_was_made_again_is_refused_and_rows_name_every_attempts_code(tmp_path):
+    """Staleness reaches past the evaluated training: the data it trained on made again after it."""
+    training, evaluation = trained_and_evaluated(tmp_path, "2026-12-16T10:00:00+00:00", "2026-12-16T11:00:00+00:00")
+    data = Stage("collect/z1_scoop_2", "collect", ("egox-collect",), (), "c" * 64, "collect/z1-c", 1.0)
+    training = dataclasses.replace(training, inputs=(data.name,))
+    stages = [data, training, evaluation]
+    write_done_stage(tmp_path, data, "2026-12-16T09:00:00+00:00")
+    record = tmp_path / training.directory / "stage.json"
+    resumed = {**json.loads(record.read_text()), "attempts": [None, {"commit": "before"}, {"commit": "train"}]}
+    record.write_text(json.dumps(resumed))
+    (row,) = collect_rows(stages, tmp_path)
+    assert row["code"] == [{"commit": "eval"}, None, {"commit": "before"}, {"commit": "train"}, {"commit": "collect"}]
+    write_done_stage(tmp_path, data, "2026-12-16T10:30:00+00:00")  # made again after the training
+    with pytest.raises(ValueError, match=r"\(eval/act-b\) was made before train/act/z1_scoop \(or what it was made"):
         collect_rows(stages, tmp_path)
 
 

@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -8,10 +9,13 @@ import time
 import psutil
 import pytest
 
+from lerobot_egox.experiment import runner
 from lerobot_egox.experiment.provenance import code_fingerprint
 from lerobot_egox.experiment.runner import (
     DONE,
     PENDING,
+    RESUMABLE,
+    STALE,
     RunFolderBusy,
     describe,
     run_folder_lock,
@@ -67,6 +71,45 @@ def test_a_stage_waits_until_its_inputs_are_done(tmp_path, capsys):
     assert f"skipped {evaluation.name}: its inputs {training.name} are not done" in capsys.readouterr().out
     assert stage_status(evaluation, tmp_path) == PENDING
     assert run_stages(plan, tmp_path, progress=False) == plan
+
+
+def test_stages_made_from_an_input_that_was_made_again_are_stale_and_made_again(tmp_path):
+    """Deleting a stage folder makes that stage again (docs/experiments.md); what was made from it, directly or
+    further down, is then stale until it is made again from the new one."""
+    data = python_stage("data", "d")
+    training = dataclasses.replace(python_stage("training", "e"), inputs=(data.name,))
+    evaluation = dataclasses.replace(python_stage("evaluation", "f"), inputs=(training.name,))
+    plan = [data, training, evaluation]
+    by_name = {stage.name: stage for stage in plan}
+    assert run_stages(plan, tmp_path, progress=False) == plan
+    assert [stage_status(s, tmp_path, by_name) for s in plan] == [DONE, DONE, DONE]
+    shutil.rmtree(tmp_path / data.directory)
+    assert [stage_status(s, tmp_path, by_name) for s in plan] == [PENDING, STALE, STALE]
+    assert stage_status(evaluation, tmp_path) == DONE  # without the plan, a stage's own record alone
+    assert "3 stages, 0 done" in describe(plan, tmp_path) and "stale " in describe(plan, tmp_path)
+    time.sleep(1.1)  # records finish to the second
+    assert run_stages(plan, tmp_path, progress=False) == plan  # the data, then everything made from it
+    assert [stage_status(s, tmp_path, by_name) for s in plan] == [DONE, DONE, DONE]
+    assert run_stages(plan, tmp_path, progress=False) == []
+    record = tmp_path / training.directory / "stage.json"
+    record.write_text(json.dumps({**json.loads(record.read_text()), "finished": "2999-01-01T00:00:00+00:00"}))
+    # made again after its training, in an emptied folder (its command's mkdir would fail in the old one)
+    assert run_stages(plan, tmp_path, progress=False) == [evaluation]
+
+
+def test_a_resumed_training_records_the_code_of_every_attempt(tmp_path, monkeypatch):
+    directory = "train/resumed-cccccccccc"
+    finish = f"import pathlib; pathlib.Path('{directory}/train/finished').touch()"
+    stage = Stage("train/resumed", "train", (sys.executable, "-c", finish), (), "c" * 64, directory, 1.0)
+    checkpoint = tmp_path / stage.output / "checkpoints" / "last" / "pretrained_model"
+    checkpoint.mkdir(parents=True)
+    (checkpoint / "train_config.json").write_text("{}")  # an interrupted training, by code that recorded nothing
+    assert stage_status(stage, tmp_path) == RESUMABLE
+    monkeypatch.setattr(runner, "lerobot_resume_command", lambda output: [sys.executable, "-c", finish])
+    assert run_stages([stage], tmp_path, progress=False) == [stage]
+    record = json.loads((tmp_path / directory / "stage.json").read_text())
+    assert record["attempts"] == [None, code_fingerprint()] and record["code"] == code_fingerprint()
+    assert (checkpoint / "train_config.json").is_file()  # resumed in place, not emptied
 
 
 def test_one_process_at_a_time_runs_the_stages_of_a_folder(tmp_path):

@@ -80,6 +80,15 @@ def test_evaluation_seeds_are_disjoint_from_collection_seeds(plan_name):
             assert int(args["seed"]) == EVAL_SEED
 
 
+def test_a_plan_whose_collections_could_reach_the_evaluation_seeds_is_refused():
+    from dataclasses import replace
+
+    largest = replace(PLANS["smoke"], target_demos=EVAL_SEED // 3, pretrain_demos=1)  # seeds 0 to 99,998
+    assert largest.collect_seeds() == (0, EVAL_SEED - 2) and build_stages(largest)
+    with pytest.raises(ValueError, match=f"collection seeds reach {EVAL_SEED + 1}, the evaluation seeds start at"):
+        build_stages(replace(largest, pretrain_demos=EVAL_SEED // 3 + 1))
+
+
 def test_a_changed_setting_changes_the_keys_of_that_stage_and_its_dependents_only():
     plan = PLANS["smoke"]
     before = by_name(build_stages(plan))

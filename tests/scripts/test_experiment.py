@@ -10,13 +10,25 @@ import pytest
 from lerobot_egox.commands import CommandError, console_script
 from lerobot_egox.experiment.figures import POOLED_LABEL
 from lerobot_egox.experiment.plans import FIG3_METHODS, PLANS, Target
-from lerobot_egox.experiment.results import summarize
-from lerobot_egox.experiment.runner import PENDING, RESUMABLE, run_stage, run_stages, stage_command, stage_status
+from lerobot_egox.experiment.results import summarize, wilson_interval
+from lerobot_egox.experiment.runner import (
+    DONE,
+    PENDING,
+    RESUMABLE,
+    STALE,
+    run_stage,
+    run_stages,
+    stage_command,
+    stage_status,
+)
 from lerobot_egox.experiment.stages import Stage, build_stages
 from lerobot_egox.scripts import experiment
 from lerobot_egox.scripts.experiment import main
 
 STOCK_TOOLS = {"egox-collect", "egox-merge", "lerobot-train", "lerobot-eval"}
+
+# One worker runs the smoke plan once and these tests on it in file order (the last one interrupts a training).
+pytestmark = pytest.mark.xdist_group("smoke_run")
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +57,7 @@ def test_smoke_plan_writes_results_figures_and_videos(smoke_run):
             "checkpoint",
         } <= set(row)
         assert (row["embodiment"], row["task"], row["n_episodes"]) == ("z1", "scoop", 1)
-        assert row["ci95"][0] <= row["success_rate"] <= row["ci95"][1]
+        assert row["ci95"] == pytest.approx(wilson_interval(sum(row["episode_successes"]), row["n_episodes"]))
         assert (smoke_run / row["checkpoint"] / "model.safetensors").is_file()
         assert (smoke_run / row["video"]).stat().st_size > 0
     assert "| z1 | scoop | ood | mxt_plus_pretrained |" in (smoke_run / "results.md").read_text()
@@ -114,7 +126,13 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint(smoke_run):
     ]
     run_stage(stage, smoke_run)
     assert (checkpoints / "last").resolve().name == "000002"
-    assert run_stages(build_stages(PLANS["smoke"]), smoke_run, progress=False) == []
+    record = json.loads((smoke_run / stage.directory / "stage.json").read_text())
+    assert len(record["attempts"]) == 2 and record["attempts"][-1] == record["code"]  # the killed run and the resume
+    # its evaluations were made from the earlier training: stale, and the only stages a run would make again
+    plan = {s.name: s for s in build_stages(PLANS["smoke"])}
+    again = [s.name for s in plan.values() if stage_status(s, smoke_run, plan) != DONE]
+    assert again == [f"eval/mxt_plus_scratch/z1_scoop/{v}" for v in ("id", "ood")]
+    assert all(stage_status(plan[name], smoke_run, plan) == STALE for name in again)
 
 
 def test_a_training_killed_before_its_first_checkpoint_starts_again(tmp_path):
