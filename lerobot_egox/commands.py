@@ -154,23 +154,30 @@ def lerobot_eval_command(
 
 
 def run_command(
-    command: Sequence[str], *, log: Path | None = None, cwd: Path | None = None, env: Mapping[str, str] | None = None
+    command: Sequence[str],
+    *,
+    log: Path | None = None,
+    cwd: Path | None = None,
+    env: Mapping[str, str] | None = None,
+    pass_fds: Sequence[int] = (),
 ) -> None:
     """Run ``command``; its output goes to the terminal, or to ``log`` (appended) when given. ``env`` adds to (or
-    overrides) this process's environment variables.
+    overrides) this process's environment variables; ``pass_fds`` are file descriptors the command inherits.
 
     Raises :class:`CommandError` on a non-zero exit, with the last lines of the log when there is one.
     """
     environment = None if env is None else os.environ | dict(env)
     if log is None:
         print("\n$ " + " ".join(command), flush=True)
-        status = _run_to_the_end(command, cwd=cwd, env=environment)
+        status = _run_to_the_end(command, cwd=cwd, env=environment, pass_fds=pass_fds)
     else:
         log.parent.mkdir(parents=True, exist_ok=True)
         with log.open("a") as stream:
             stream.write("$ " + " ".join(command) + "\n")
             stream.flush()
-            status = _run_to_the_end(command, cwd=cwd, env=environment, stdout=stream, stderr=subprocess.STDOUT)
+            status = _run_to_the_end(
+                command, cwd=cwd, env=environment, stdout=stream, stderr=subprocess.STDOUT, pass_fds=pass_fds
+            )
     if status != 0:
         message = f"{Path(command[0]).name} exited with status {status}"
         if log is not None:

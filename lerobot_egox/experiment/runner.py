@@ -44,24 +44,35 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
     sys.exit(128 + signum)
 
 
+# The open lock file of each run folder this process holds (resolved path -> descriptor), passed on to the stages'
+# tools so that the lock lasts as long as the last of them.
+_held_locks: dict[Path, int] = {}
+
+
 @contextlib.contextmanager
 def run_folder_lock(root: Path) -> Iterator[None]:
     """Hold an exclusive lock on ``root`` while its stages run: a second process would take a running training
     for an interrupted one, or empty the folder of a stage that is still running.
 
     While it is held, SIGTERM ends this process through Python's exit path (in the main thread), so the running
-    stage's tool is killed (``commands.run_command`` kills its child on the way out) before the lock is released."""
+    stage's tool is killed (``commands.run_command`` kills its child on the way out) before the lock is released.
+    Each stage's tool inherits the lock file (:func:`run_stage`), so a tool left running by a ``kill -9`` of this
+    process keeps the folder locked until it ends."""
     root.mkdir(parents=True, exist_ok=True)
     with open(root / LOCK_NAME, "w") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise RunFolderBusy(f"another egox-experiment is running in {root}; wait for it to end") from None
+            raise RunFolderBusy(
+                f"another egox-experiment, or a tool one started, is running in {root}; wait for it to end"
+            ) from None
         in_main_thread = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGTERM, _exit_on_sigterm) if in_main_thread else None
+        _held_locks[root.resolve()] = handle.fileno()
         try:
             yield
         finally:
+            del _held_locks[root.resolve()]
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
             fcntl.flock(handle, fcntl.LOCK_UN)
@@ -110,9 +121,11 @@ def format_duration(seconds: float) -> str:
     return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
 
 
-def describe(stages: Sequence[Stage], root: Path) -> str:
-    """The dry run: every stage with its status, estimated time and command, and the total still to run."""
-    lines, pending, done, plan = [], 0.0, 0, {stage.name: stage for stage in stages}
+def describe(stages: Sequence[Stage], root: Path, plan_stages: Sequence[Stage] | None = None) -> str:
+    """The dry run: every stage with its status, estimated time and command, and the total still to run; inputs
+    are looked up in ``plan_stages`` (by default ``stages``)."""
+    plan = {stage.name: stage for stage in (plan_stages if plan_stages is not None else stages)}
+    lines, pending, done = [], 0.0, 0
     for stage in stages:
         status = stage_status(stage, root, plan)
         done += status == DONE
@@ -145,7 +158,8 @@ def run_stage(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None)
     write_text_atomically(attempts_path, json.dumps(attempts, indent=2))
     start = time.monotonic()
     try:
-        run_command(command, log=folder / LOG_NAME, cwd=root, env=stage.env)
+        lock = _held_locks.get(root.resolve())
+        run_command(command, log=folder / LOG_NAME, cwd=root, env=stage.env, pass_fds=() if lock is None else (lock,))
     except CommandError as error:
         raise CommandError(f"stage {stage.name} failed ({folder}): {error}") from error
     seconds = time.monotonic() - start

@@ -136,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
 
+    if args.report_only and (args.dry_run or args.only):
+        parser.error("--report_only runs nothing: it takes neither --dry_run nor --only")
     plan = PLANS[args.plan]
     if args.targets:
         try:
@@ -151,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         selected = [stage for stage in stages if stage.kind in kinds]
     root = args.out.absolute()
     if args.dry_run:
-        print(describe(selected, root))
+        print(describe(selected, root, plan_stages=stages))
         print(f"costs: {plan.cost_source}")
         return 0
     try:

@@ -113,7 +113,9 @@ def test_a_resumed_training_records_the_code_of_every_attempt(tmp_path, monkeypa
 
 
 def test_one_process_at_a_time_runs_the_stages_of_a_folder(tmp_path):
-    busy = pytest.raises(RunFolderBusy, match=f"another egox-experiment is running in {tmp_path}")
+    busy = pytest.raises(
+        RunFolderBusy, match=f"another egox-experiment, or a tool one started, is running in {tmp_path}"
+    )
     with run_folder_lock(tmp_path), busy, run_folder_lock(tmp_path):
         pass
     with run_folder_lock(tmp_path):  # released when the first run ends
@@ -153,4 +155,32 @@ def test_sigterm_during_a_stage_ends_its_tool_before_the_lock_is_released(tmp_pa
     assert parent.wait(timeout=30) == 128 + signal.SIGTERM
     tool.wait(timeout=10)  # raises psutil.TimeoutExpired if the tool outlived the run
     with run_folder_lock(tmp_path):  # and the folder is free again
+        pass
+
+
+def test_a_tool_left_running_by_a_killed_run_keeps_the_folder_locked(tmp_path):
+    """``kill -9`` of egox-experiment skips its exit path, so its running tool lives on; a second run must not take
+    the folder (and resume or empty the stage under that tool) until the tool has ended."""
+    script = (
+        "import sys, pathlib\n"
+        "from lerobot_egox.experiment.runner import run_folder_lock, run_stage\n"
+        "from lerobot_egox.experiment.stages import Stage\n"
+        "root = pathlib.Path(sys.argv[1])\n"
+        "sleep = (sys.executable, '-c', 'import time; time.sleep(120)')\n"
+        "with run_folder_lock(root):\n"
+        "    run_stage(Stage('eval/sleep', 'eval', sleep, (), 'a' * 64, 'eval/sleep-aaaaaaaaaa', 1.0), root)\n"
+    )
+    parent = psutil.Popen([sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while not parent.children() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    (tool,) = parent.children()
+    parent.kill()
+    parent.wait(timeout=30)
+    assert tool.is_running()
+    with pytest.raises(RunFolderBusy, match="or a tool one started"), run_folder_lock(tmp_path):
+        pass
+    tool.kill()
+    tool.wait(timeout=30)
+    with run_folder_lock(tmp_path):  # free once the tool has ended
         pass

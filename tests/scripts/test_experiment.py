@@ -106,7 +106,7 @@ def test_dry_run_lists_stages_with_status_and_estimate_and_runs_nothing(smoke_ru
     assert not fresh.exists()
 
 
-def test_an_interrupted_training_resumes_from_its_last_checkpoint(smoke_run):
+def test_an_interrupted_training_resumes_from_its_last_checkpoint(smoke_run, capsys):
     stage = next(s for s in build_stages(PLANS["smoke"]) if s.name == "train/mxt_plus_scratch/z1_scoop")
     checkpoints = smoke_run / stage.output / "checkpoints"
     # as if killed after the step-1 checkpoint: no record, no step-2 checkpoint
@@ -133,6 +133,9 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint(smoke_run):
     again = [s.name for s in plan.values() if stage_status(s, smoke_run, plan) != DONE]
     assert again == [f"eval/mxt_plus_scratch/z1_scoop/{v}" for v in ("id", "ood")]
     assert all(stage_status(plan[name], smoke_run, plan) == STALE for name in again)
+    assert main(["--plan", "smoke", "--out", str(smoke_run), "--only", "eval", "--dry_run"]) == 0
+    stale = [line.split()[-2] for line in capsys.readouterr().out.splitlines() if line.startswith("stale")]
+    assert stale == again  # the inputs of the listed evaluations looked up in the whole plan
 
 
 def test_a_training_killed_before_its_first_checkpoint_starts_again(tmp_path):
@@ -161,6 +164,10 @@ def test_only_runs_the_stages_of_the_kinds_asked_for(tmp_path, monkeypatch, caps
     assert len(listed) == sum(s.kind == "collect" for s in stages)
     with pytest.raises(SystemExit):
         main(["--plan", "smoke", "--out", str(tmp_path), "--only", "training"])
+    for flag in ("--dry_run", "--only=eval"):
+        with pytest.raises(SystemExit):
+            main(["--plan", "smoke", "--out", str(tmp_path), "--report_only", flag])
+    assert "--report_only runs nothing: it takes neither --dry_run nor --only" in capsys.readouterr().err
 
 
 def test_fig4_shows_only_the_scoop_targets_and_a_figure_with_nothing_to_draw_is_removed(tmp_path, monkeypatch):
