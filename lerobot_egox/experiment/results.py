@@ -16,7 +16,7 @@ from scipy import stats
 
 from lerobot_egox.atomic_files import copy_atomically, write_text_atomically
 from lerobot_egox.experiment.plans import EVAL_SEED, METHODS
-from lerobot_egox.experiment.runner import stage_record, stale_inputs
+from lerobot_egox.experiment.runner import checkpointed_step, stage_record, stale_inputs
 from lerobot_egox.experiment.stages import CHECKPOINT, Stage
 
 CONFIDENCE = 0.95
@@ -137,10 +137,12 @@ def evaluated_checkpoint(policy: Stage, root: Path) -> tuple[str, int]:
     """The checkpoint folder that ``checkpoints/last`` of a done train stage points to (relative to ``root``) and
     the training step LeRobot recorded in it."""
     last = (root / policy.output / CHECKPOINT).parent
-    step_file = last / "training_state" / "training_step.json"
-    if not step_file.is_file():
-        raise ValueError(f"{step_file}: missing, so the evaluated checkpoint's step is unknown; re-run {policy.name}")
-    step = int(json.loads(step_file.read_text())["step"])
+    step = checkpointed_step(policy, root)
+    if step is None:
+        raise ValueError(
+            f"{last / 'training_state'}: no training_step.json, so the evaluated checkpoint's step is unknown; "
+            f"re-run {policy.name}"
+        )
     return (last.resolve().relative_to(root.resolve()) / CHECKPOINT.name).as_posix(), step
 
 

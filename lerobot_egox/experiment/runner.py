@@ -109,6 +109,22 @@ def stage_status(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = No
     return PENDING
 
 
+def checkpointed_step(stage: Stage, root: Path) -> int | None:
+    """The training step LeRobot recorded in a train stage's ``checkpoints/last``; None without one."""
+    step_file = (root / stage.output / CHECKPOINT).parent / "training_state" / "training_step.json"
+    return int(json.loads(step_file.read_text())["step"]) if step_file.is_file() else None
+
+
+def remaining_estimate_s(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None) -> float:
+    """The estimated seconds ``stage`` still needs: none when done, the share of its steps not yet checkpointed for a
+    resumable training, else its whole estimate."""
+    status = stage_status(stage, root, plan)
+    if status == DONE:
+        return 0.0
+    step, steps = (checkpointed_step(stage, root), stage.info.get("steps")) if status == RESUMABLE else (None, None)
+    return stage.estimate_s if step is None or not steps else stage.estimate_s * max(0.0, 1.0 - step / steps)
+
+
 def stage_command(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None) -> list[str]:
     """The command that brings ``stage`` to done from its current state."""
     if stage_status(stage, root, plan) == RESUMABLE:
@@ -127,11 +143,11 @@ def describe(stages: Sequence[Stage], root: Path, plan_stages: Sequence[Stage] |
     plan = {stage.name: stage for stage in (plan_stages if plan_stages is not None else stages)}
     lines, pending, done = [], 0.0, 0
     for stage in stages:
-        status = stage_status(stage, root, plan)
+        status, remaining = stage_status(stage, root, plan), remaining_estimate_s(stage, root, plan)
         done += status == DONE
-        if status != DONE:
-            pending += stage.estimate_s
-        lines.append(f"{status:9s} {format_duration(stage.estimate_s):>7s}  {stage.name}  [{stage.directory}]")
+        pending += remaining
+        shown = stage.estimate_s if status == DONE else remaining
+        lines.append(f"{status:9s} {format_duration(shown):>7s}  {stage.name}  [{stage.directory}]")
         command = stage_command(stage, root, plan)
         lines.append("          $ " + " ".join([Path(command[0]).name, *command[1:]]))
     lines.append(
@@ -201,8 +217,9 @@ def run_stages(
 
     A stage whose inputs (looked up in ``plan_stages``, by default ``stages``) are not all done is skipped with a
     message, so that ``--only eval`` never evaluates a training that has not finished. With ``max_hours`` a stage
-    after the first is started only if its estimate still fits in the budget; the run then stops and a later call
-    goes on from there. The progress bar counts estimated seconds, so its ETA follows the real pace.
+    after the first is started only if its estimate (for a resumable training, of the steps still to run) fits in the
+    budget; the run then stops and a later call goes on from there. The progress bar counts estimated seconds, so its
+    ETA follows the real pace.
     """
     by_name = {stage.name: stage for stage in (plan_stages if plan_stages is not None else stages)}
     unknown = sorted({name for stage in stages for name in stage.inputs if name not in by_name})
@@ -211,9 +228,10 @@ def run_stages(
             f"inputs {unknown} are not among the stages given; pass every stage of the plan as plan_stages"
         )
     todo = [stage for stage in stages if stage_status(stage, root, by_name) != DONE]
+    remaining = {stage.name: remaining_estimate_s(stage, root, by_name) for stage in todo}
     budget_s = None if max_hours is None else max_hours * 3600.0
     bar = tqdm(
-        total=round(sum(stage.estimate_s for stage in todo)),
+        total=round(sum(remaining.values())),
         unit="s",
         desc="egox-experiment",
         bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix} [{elapsed}<{remaining}]",
@@ -234,19 +252,22 @@ def run_stages(
         waiting = [name for name in stage.inputs if stage_status(by_name[name], root, by_name) != DONE]
         if waiting:
             bar.write(f"skipped {stage.name}: its inputs {', '.join(waiting)} are not done")
-            bar.update(round(stage.estimate_s))
+            bar.update(round(remaining[stage.name]))
             continue
         elapsed = time.monotonic() - start
-        if budget_s is not None and ran and elapsed + stage.estimate_s > budget_s:
+        if budget_s is not None and ran and elapsed + remaining[stage.name] > budget_s:
+            left = sum(remaining[s.name] for s in todo[index:])
             bar.write(
                 f"stopping within --max_hours {max_hours}: {len(todo) - index} stages left "
-                f"(about {format_duration(sum(s.estimate_s for s in todo[index:]))}); run the same command again"
+                f"(about {format_duration(left)}); run the same command again"
             )
             break
         bar.set_postfix_str(f"{index + 1}/{len(todo)} {stage.name}")
         seconds = run_stage(stage, root, by_name)
-        bar.update(round(stage.estimate_s))
-        bar.write(f"done {stage.name} in {format_duration(seconds)} (estimated {format_duration(stage.estimate_s)})")
+        bar.update(round(remaining[stage.name]))
+        bar.write(
+            f"done {stage.name} in {format_duration(seconds)} (estimated {format_duration(remaining[stage.name])})"
+        )
         ran.append(stage)
     bar.close()
     return ran

@@ -97,6 +97,21 @@ def test_stages_made_from_an_input_that_was_made_again_are_stale_and_made_again(
     assert run_stages(plan, tmp_path, progress=False) == [evaluation]
 
 
+def test_a_resumable_training_is_charged_the_steps_it_has_left(tmp_path):
+    directory = "train/half-cccccccccc"
+    stage = Stage("train/half", "train", ("lerobot-train",), (), "c" * 64, directory, 2 * HOUR_S, {"steps": 3000})
+    checkpoints = tmp_path / stage.output / "checkpoints"
+    (checkpoints / "001500" / "pretrained_model").mkdir(parents=True)
+    (checkpoints / "001500" / "pretrained_model" / "train_config.json").write_text("{}")
+    (checkpoints / "001500" / "training_state").mkdir()
+    (checkpoints / "001500" / "training_state" / "training_step.json").write_text(json.dumps({"step": 1500}))
+    (checkpoints / "last").symlink_to("001500")
+    assert stage_status(stage, tmp_path) == RESUMABLE
+    assert runner.remaining_estimate_s(stage, tmp_path) == pytest.approx(HOUR_S)
+    listing = describe([stage], tmp_path)
+    assert "resumable   1h00m  train/half" in listing and "for the rest on this machine: 1h00m" in listing
+
+
 def test_a_resumed_training_records_the_code_of_every_attempt(tmp_path, monkeypatch):
     directory = "train/resumed-cccccccccc"
     finish = f"import pathlib; pathlib.Path('{directory}/train/finished').touch()"
