@@ -3,9 +3,11 @@ import json
 
 import pytest
 
+from lerobot_egox.experiment.plans import EVAL_SEED
 from lerobot_egox.experiment.results import (
     collect_rows,
     episode_metrics,
+    eval_summary,
     markdown_table,
     mean_interval,
     means_table,
@@ -168,3 +170,79 @@ def test_pooled_means_compare_methods_on_the_targets_they_all_have():
     assert (mxt["n_episodes"], mxt["success_rate"]) == (5, 0.8)  # pooled episodes, not the mean of the rates
     assert mxt["ci95"] == pytest.approx(wilson_interval(4, 5))
     assert "| fig3 | id | mxt | 80 (38-96) | 0.900 (" in means_table(means)
+
+
+REPLAYED_LENGTH = 150  # env steps per evaluated episode: the replayed expert (124 steps) succeeds within it
+
+
+def test_a_real_eval_loop_with_a_success_and_a_failure_gives_each_episodes_success_and_score(tmp_path):
+    """LeRobot's own eval loop, two EgoX envs at once: one replays the expert's actions for its seed and succeeds
+    (its env then auto-resets while the other runs on), the other holds the first action and fails. The summary
+    reads one success, one failure and each episode's final score."""
+    import numpy as np
+    import torch
+    from lerobot.envs.factory import make_env
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.pretrained import PreTrainedPolicy
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+    from lerobot.scripts.lerobot_eval import eval_policy_all
+
+    from lerobot_egox.envs.configuration_egox import EgoXEnvConfig
+    from lerobot_egox.envs.egox_env import EgoXEnv
+    from lerobot_egox.envs.rollout import expert_rollout
+
+    class Replay(PreTrainedPolicy):
+        """Plays one recorded action sequence per env (the last action once a sequence ends)."""
+
+        config_class, name = ACTConfig, "replay"
+
+        def __init__(self, plans: list[np.ndarray]) -> None:
+            super().__init__(ACTConfig(device="cpu"))
+            self.plans, self.step = plans, 0
+
+        def reset(self) -> None:
+            self.step = 0
+
+        def get_optim_params(self) -> list:
+            return []
+
+        def forward(self, batch):
+            raise NotImplementedError
+
+        def predict_action_chunk(self, batch):
+            raise NotImplementedError
+
+        def select_action(self, batch) -> torch.Tensor:
+            actions = np.stack([plan[min(self.step, len(plan) - 1)] for plan in self.plans])
+            self.step += 1
+            return torch.as_tensor(actions, dtype=torch.float32)
+
+    image_size = (32, 32)
+    env = EgoXEnv("xarm7", "sort", "id", image_size=image_size)
+    expert = list(expert_rollout(env, EVAL_SEED, REPLAYED_LENGTH))
+    assert expert[-1].info["is_success"] and len(expert) < REPLAYED_LENGTH
+    still = np.stack([expert[0].action] * REPLAYED_LENGTH)
+    env.reset(seed=EVAL_SEED + 1)
+    still_score = sum(env.step(action)[1] for action in still)  # the env's reward: the task score's increase
+    env.close()
+    config = EgoXEnvConfig(embodiment="xarm7", task="sort", image_size=image_size, episode_length=REPLAYED_LENGTH)
+    env_pre, env_post = config.get_env_processors()
+    actions_out = PolicyProcessorPipeline(
+        steps=[], to_transition=policy_action_to_transition, to_output=transition_to_policy_action
+    )
+    with torch.no_grad():
+        info = eval_policy_all(
+            envs=make_env(config, n_envs=2),
+            policy=Replay([np.stack([t.action for t in expert]), still]),
+            env_preprocessor=env_pre,
+            env_postprocessor=env_post,
+            preprocessor=PolicyProcessorPipeline(steps=[]),
+            postprocessor=actions_out,
+            n_episodes=2,
+            start_seed=EVAL_SEED,
+        )
+    (tmp_path / "eval_info.json").write_text(json.dumps(info))
+    summary, _ = eval_summary(tmp_path / "eval_info.json")
+    assert summary["episode_successes"] == [True, False] and summary["success_rate"] == 0.5
+    assert summary["episode_scores"] == pytest.approx([1.0, still_score]) and still_score < 1.0
