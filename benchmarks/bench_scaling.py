@@ -47,7 +47,6 @@ import numpy as np
 from scipy import stats
 
 from lerobot_egox.experiment.plans import COLLECT_ATTEMPTS_PER_DEMO, CPU_POLICY_ARGS, EVAL_SEED
-from lerobot_egox.scripts.collect import DEFAULT_ATTEMPTS_PER_EPISODE
 
 BATCH_SIZE = 32
 MIN_FIT_POINTS = 3  # a two-parameter fit on fewer points has no residual to estimate its uncertainty from
@@ -296,7 +295,7 @@ def data_env(data: Path, episodes: int) -> dict:
             f"found sources {[source.get('source') for source in sources]}"
         )
     settings = sources[0]["settings"]
-    last_seed = settings["seed"] + settings.get("max_attempts", DEFAULT_ATTEMPTS_PER_EPISODE * episodes) - 1
+    last_seed = settings["seed"] + settings.get("max_attempts", COLLECT_ATTEMPTS_PER_DEMO * episodes) - 1
     if last_seed >= EVAL_SEED:
         raise SystemExit(
             f"{path}: the demos' seeds ({settings['seed']} up to {last_seed}) may reach the evaluation seeds from "

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, replace
 
 from lerobot_egox.commands import CPU_NUM_WORKERS, cpu_train_env
 from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, SIMULATED, TASK_NAMES
+from lerobot_egox.scripts.collect import DEFAULT_ATTEMPTS_PER_EPISODE
 
 # The paper's Fig. 4 (embodiment dreaming ablation) evaluates MXT against MXT+ on Scoop for these embodiments.
 FIG4_TASK = "scoop"
@@ -25,7 +26,7 @@ FIG4_METHODS: tuple[str, ...] = ("mxt_pretrained", "mxt_plus_pretrained")
 # (lerobot_eval.py eval_policy: range(start_seed + batch_ix * num_envs, ...)). EVAL_SEED lies above every
 # collection seed a plan can use (checked in build_stages), so no evaluation scene was ever demonstrated.
 COLLECT_SEED = 0
-COLLECT_ATTEMPTS_PER_DEMO = 3
+COLLECT_ATTEMPTS_PER_DEMO = DEFAULT_ATTEMPTS_PER_EPISODE  # egox-collect's own default
 EVAL_SEED = 100_000
 TRAIN_SEED = 1000
 

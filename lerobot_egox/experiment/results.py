@@ -16,7 +16,7 @@ from scipy import stats
 
 from lerobot_egox.atomic_files import copy_atomically, write_text_atomically
 from lerobot_egox.experiment.plans import EVAL_SEED, METHODS
-from lerobot_egox.experiment.runner import checkpointed_step, stage_record, stale_inputs
+from lerobot_egox.experiment.runner import DONE, checkpointed_step, stage_record, stage_status, stale_inputs
 from lerobot_egox.experiment.stages import CHECKPOINT, Stage
 
 CONFIDENCE = 0.95
@@ -182,12 +182,13 @@ def result_row(stage: Stage, stages: dict[str, Stage], root: Path) -> dict:
 
 
 def collect_rows(stages: Sequence[Stage], root: Path) -> list[dict]:
-    """Rows of every done eval stage, in the order of the plan."""
+    """Rows of every done eval stage, in the order of the plan; stale ones (see :func:`runner.stale_inputs`) are
+    left out until they are made again."""
     by_name = {stage.name: stage for stage in stages}
     return [
         result_row(stage, by_name, root)
         for stage in stages
-        if stage.kind == "eval" and stage_record(stage, root) is not None
+        if stage.kind == "eval" and stage_status(stage, root, by_name) == DONE
     ]
 
 

@@ -2,10 +2,12 @@
 
 A stage is done when ``<stage folder>/stage.json`` holds its key; that record is written only after the command
 succeeded, with the fingerprint of the code that ran it (and of every earlier attempt a resumed training continued).
-A done stage is stale when one of its inputs was made again after it, or is gone, or is stale itself; a stale stage
-is made again. A train stage with a checkpoint continues with LeRobot's ``--resume=true``; any other unfinished stage
-starts again from an empty folder (``egox-merge`` and ``lerobot-eval`` refuse an existing output). A stage runs only
-once its inputs are done, and one process at a time runs the stages of a folder (``run_folder_lock``).
+Each record has an id of that making (``made``) and the ids of its inputs' makings (``made_from``); a done stage is
+stale when one of its inputs was made again since, or is gone, or is stale itself, and a stale stage is made again.
+A train stage with a checkpoint of its current inputs continues with LeRobot's ``--resume=true``; any other
+unfinished stage starts again from an empty folder (``egox-merge`` and ``lerobot-eval`` refuse an existing output).
+A stage runs only once its inputs are done, and one process at a time runs the stages of a folder
+(``run_folder_lock``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Iterator, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -68,14 +71,16 @@ def run_folder_lock(root: Path) -> Iterator[None]:
             ) from None
         in_main_thread = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGTERM, _exit_on_sigterm) if in_main_thread else None
-        _held_locks[root.resolve()] = handle.fileno()
+        key = root.resolve()
+        _held_locks[key] = handle.fileno()
         try:
             yield
         finally:
-            del _held_locks[root.resolve()]
+            del _held_locks[key]
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
-            fcntl.flock(handle, fcntl.LOCK_UN)
+            # no LOCK_UN: it would release the lock for the tools that share it too; closing the file releases this
+            # process's hold, and the lock ends with the last holder
 
 
 def stage_record(stage: Stage, root: Path) -> dict | None:
@@ -87,24 +92,54 @@ def stage_record(stage: Stage, root: Path) -> dict | None:
     return value if value.get("key") == stage.key else None
 
 
+def _made(record: dict) -> str:
+    """What identifies one making of a stage: the id its record holds (older records: when it finished)."""
+    return record.get("made", record["finished"])
+
+
+def inputs_made(stage: Stage, root: Path, plan: Mapping[str, Stage]) -> dict[str, str | None]:
+    """Which making of each input of ``stage`` is in the folder now (None: the input is not done); a stage records
+    this (``made_from``) when it starts, and is stale once it no longer holds."""
+    records = {name: stage_record(plan[name], root) for name in stage.inputs}
+    return {name: None if record is None else _made(record) for name, record in records.items()}
+
+
 def stale_inputs(stage: Stage, root: Path, plan: Mapping[str, Stage]) -> list[str]:
     """The inputs of a done ``stage`` that are not what it was made from: not done (deleted, or made with another
-    key), stale themselves, or finished after it (made again). ``plan`` maps stage names to stages."""
-    finished = stage_record(stage, root)["finished"]
+    key), made again since (their record's ``made`` id is not the one ``stage`` recorded in ``made_from``; for
+    records older than these ids: finished after ``stage``), or stale themselves. ``plan`` maps names to stages."""
+    record = stage_record(stage, root)
+    made_from = record.get("made_from")
     stale = []
-    for name in stage.inputs:
-        record = stage_record(plan[name], root)
-        if record is None or record["finished"] > finished or stale_inputs(plan[name], root, plan):
+    for name, made in inputs_made(stage, root, plan).items():
+        if made is None:
+            changed = True
+        elif made_from is not None:
+            changed = made != made_from.get(name)
+        else:  # a record older than made_from: an input that finished after it was made again
+            changed = stage_record(plan[name], root)["finished"] > record["finished"]
+        if changed or stale_inputs(plan[name], root, plan):
             stale.append(name)
     return stale
 
 
+def _attempts(stage: Stage, root: Path) -> dict | None:
+    """``attempts.json`` of a stage folder: the codes of the runs of its command so far and the inputs it was made
+    from (``made_from``); None where none was written (a fresh folder, or code that did not record attempts)."""
+    path = root / stage.directory / ATTEMPTS_NAME
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def stage_status(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None) -> str:
-    """``done`` (recorded with this key), ``stale`` (done, but an input changed since: see :func:`stale_inputs`,
-    checked when ``plan`` is given), ``resumable`` (a train stage with a checkpoint) or ``pending``."""
+    """``done`` (recorded with this key), ``stale`` (done, but an input changed since: see :func:`stale_inputs`),
+    ``resumable`` (a train stage with a checkpoint, made from its inputs as they are now) or ``pending``. The inputs
+    are checked when ``plan`` is given."""
     if stage_record(stage, root) is not None:
         return STALE if plan is not None and stale_inputs(stage, root, plan) else DONE
     if stage.kind == "train" and (root / stage.output / CHECKPOINT / "train_config.json").is_file():
+        attempts = _attempts(stage, root)
+        if plan is not None and attempts is not None and attempts["made_from"] != inputs_made(stage, root, plan):
+            return PENDING  # its checkpoint was trained on inputs made again since: start over
         return RESUMABLE
     return PENDING
 
@@ -137,10 +172,19 @@ def format_duration(seconds: float) -> str:
     return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
 
 
+def _check_inputs_known(stages: Sequence[Stage], plan: Mapping[str, Stage]) -> None:
+    unknown = sorted({name for stage in stages for name in stage.inputs if name not in plan})
+    if unknown:
+        raise ValueError(
+            f"inputs {unknown} are not among the stages given; pass every stage of the plan as plan_stages"
+        )
+
+
 def describe(stages: Sequence[Stage], root: Path, plan_stages: Sequence[Stage] | None = None) -> str:
     """The dry run: every stage with its status, estimated time and command, and the total still to run; inputs
     are looked up in ``plan_stages`` (by default ``stages``)."""
     plan = {stage.name: stage for stage in (plan_stages if plan_stages is not None else stages)}
+    _check_inputs_known(stages, plan)
     lines, pending, done = [], 0.0, 0
     for stage in stages:
         status, remaining = stage_status(stage, root, plan), remaining_estimate_s(stage, root, plan)
@@ -160,18 +204,19 @@ def run_stage(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None)
     """Run one stage to done in ``root`` (a stale one, see :func:`stale_inputs`, from an empty folder); returns its
     wall time in seconds."""
     folder = root / stage.directory
-    command = stage_command(stage, root, plan)
-    attempts_path = folder / ATTEMPTS_NAME
+    made_from = None if plan is None else inputs_made(stage, root, plan)
     if stage_status(stage, root, plan) == RESUMABLE:
+        command = lerobot_resume_command(stage.output)
         # a checkpoint without attempts.json was made by code that did not record itself
-        attempts = json.loads(attempts_path.read_text()) if attempts_path.is_file() else [None]
+        attempts = _attempts(stage, root) or {"codes": [None], "made_from": made_from}
     else:
+        command = list(stage.command)
         shutil.rmtree(folder, ignore_errors=True)
-        attempts = []
+        attempts = {"codes": [], "made_from": made_from}
     folder.mkdir(parents=True, exist_ok=True)
     code = code_fingerprint()  # the code the stage's tool is about to import
-    attempts.append(code)
-    write_text_atomically(attempts_path, json.dumps(attempts, indent=2))
+    attempts["codes"].append(code)
+    write_text_atomically(folder / ATTEMPTS_NAME, json.dumps(attempts, indent=2))
     start = time.monotonic()
     try:
         lock = _held_locks.get(root.resolve())
@@ -188,20 +233,24 @@ def run_stage(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None)
         "seconds": round(seconds, 1),
         "estimate_s": round(stage.estimate_s, 1),
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+        "made": uuid.uuid4().hex,  # this making of the stage, for the made_from of the stages made from it
         "code": code,
-        "attempts": attempts,  # every run of the command into this folder, the last one ``code``
+        "attempts": attempts["codes"],  # every run of the command into this folder, the last one ``code``
+        "made_from": attempts["made_from"],  # the making of each input it was made from (None: without the plan)
     }
     write_text_atomically(folder / RECORD_NAME, json.dumps(record, indent=2))
     return seconds
 
 
 def stages_from_other_code(stages: Sequence[Stage], root: Path, current: dict) -> list[tuple[Stage, dict | None]]:
-    """The done stages whose record names other code than ``current`` (or none), with that record's code."""
+    """The done stages a run of other code than ``current`` (or of unrecorded code) took part in, with that code."""
     other = []
     for stage in stages:
         record = stage_record(stage, root)
-        if record is not None and record.get("code") != current:
-            other.append((stage, record.get("code")))
+        if record is not None:
+            foreign = [code for code in (record.get("code"), *record.get("attempts", ())) if code != current]
+            if foreign:
+                other.append((stage, foreign[0]))
     return other
 
 
@@ -222,11 +271,7 @@ def run_stages(
     ETA follows the real pace.
     """
     by_name = {stage.name: stage for stage in (plan_stages if plan_stages is not None else stages)}
-    unknown = sorted({name for stage in stages for name in stage.inputs if name not in by_name})
-    if unknown:
-        raise ValueError(
-            f"inputs {unknown} are not among the stages given; pass every stage of the plan as plan_stages"
-        )
+    _check_inputs_known(stages, by_name)
     todo = [stage for stage in stages if stage_status(stage, root, by_name) != DONE]
     remaining = {stage.name: remaining_estimate_s(stage, root, by_name) for stage in todo}
     budget_s = None if max_hours is None else max_hours * 3600.0

@@ -592,8 +592,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
         return self
 
     def _to_eval(self) -> None:
-        """Eval mode for inference; a no-op when already there (``eval()`` walks every submodule: about 1 ms, a fifth
-        of a chunk's inference at batch 1)."""
+        """Eval mode for inference; a no-op when already there (``eval()`` walks every submodule: about 1 ms, a tenth
+        of a chunk's inference at batch 1 on a 2-core CPU)."""
         if self.training:
             self.eval()
 

@@ -29,7 +29,15 @@ from lerobot_egox.experiment.plans import (
 )
 from lerobot_egox.experiment.provenance import code_fingerprint, describe_fingerprint
 from lerobot_egox.experiment.results import collect_rows, pooled_means, write_results
-from lerobot_egox.experiment.runner import DONE, RunFolderBusy, describe, run_folder_lock, run_stages, stage_status
+from lerobot_egox.experiment.runner import (
+    DONE,
+    STALE,
+    RunFolderBusy,
+    describe,
+    run_folder_lock,
+    run_stages,
+    stage_status,
+)
 from lerobot_egox.experiment.stages import STAGE_KINDS, Stage, build_stages
 from lerobot_egox.scripts.flags import add_flag
 
@@ -73,7 +81,8 @@ def report(plan: Plan, stages: list[Stage], root: Path) -> list[dict]:
     seeds = seeds_record(plan)
     evals = [s for s in stages if s.kind == "eval"]
     plan_stages = {s.name: s for s in stages}
-    missing = [s.name for s in evals if stage_status(s, root, plan_stages) != DONE]
+    statuses = [stage_status(s, root, plan_stages) for s in evals]
+    missing, stale = sum(status != DONE for status in statuses), sum(status == STALE for status in statuses)
     header = (
         f"# egox-experiment, plan `{plan.name}`\n\n{plan.description}.\n\n"
         f"Targets: {', '.join(str(t) for t in plan.targets)}. "
@@ -87,7 +96,8 @@ def report(plan: Plan, stages: list[Stage], root: Path) -> list[dict]:
     if codes:
         header += f"\nCode that made the stages of these results: {'; '.join(codes)}.\n"
     if missing:
-        header += f"\n{len(missing)} of {len(evals)} evaluations not run yet.\n"
+        header += f"\n{missing} of {len(evals)} evaluations not run yet"
+        header += f" ({stale} of them stale: made before an input was made again).\n" if stale else ".\n"
     title = f"plan {plan.name}"
     fig4_rows = [row for row in rows if Target(row["embodiment"], row["task"]).in_fig4]
     comparisons = (
@@ -136,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
 
-    if args.report_only and (args.dry_run or args.only):
-        parser.error("--report_only runs nothing: it takes neither --dry_run nor --only")
+    if args.report_only and (args.dry_run or args.only or args.max_hours is not None):
+        parser.error("--report_only runs nothing: it takes none of --dry_run, --only and --max_hours")
     plan = PLANS[args.plan]
     if args.targets:
         try:

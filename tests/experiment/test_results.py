@@ -12,6 +12,7 @@ from lerobot_egox.experiment.results import (
     mean_interval,
     means_table,
     pooled_means,
+    result_row,
     summarize,
     wilson_interval,
 )
@@ -119,8 +120,9 @@ def test_a_row_names_the_checkpoint_and_step_it_evaluated_and_the_code_of_its_st
 
 def test_an_evaluation_made_before_its_training_finished_is_refused(tmp_path):
     stages = trained_and_evaluated(tmp_path, "2026-12-16T12:00:00+00:00", "2026-12-16T11:00:00+00:00")
+    assert collect_rows(stages, tmp_path) == []  # left out of the report until it is made again
     with pytest.raises(ValueError, match=r"eval/act/z1_scoop/id \(eval/act-b\) was made before train/act/z1_scoop"):
-        collect_rows(stages, tmp_path)
+        result_row(stages[1], {s.name: s for s in stages}, tmp_path)
 
 
 def test_an_evaluation_whose_training_data_was_made_again_is_refused_and_rows_name_every_attempts_code(tmp_path):
@@ -136,8 +138,9 @@ def test_an_evaluation_whose_training_data_was_made_again_is_refused_and_rows_na
     (row,) = collect_rows(stages, tmp_path)
     assert row["code"] == [{"commit": "eval"}, None, {"commit": "before"}, {"commit": "train"}, {"commit": "collect"}]
     write_done_stage(tmp_path, data, "2026-12-16T10:30:00+00:00")  # made again after the training
+    assert collect_rows(stages, tmp_path) == []
     with pytest.raises(ValueError, match=r"\(eval/act-b\) was made before train/act/z1_scoop \(or what it was made"):
-        collect_rows(stages, tmp_path)
+        result_row(evaluation, {s.name: s for s in stages}, tmp_path)
 
 
 def cell(embodiment, task, variant, method, successes, scores):

@@ -87,14 +87,48 @@ def test_stages_made_from_an_input_that_was_made_again_are_stale_and_made_again(
     assert [stage_status(s, tmp_path, by_name) for s in plan] == [PENDING, STALE, STALE]
     assert stage_status(evaluation, tmp_path) == DONE  # without the plan, a stage's own record alone
     assert "3 stages, 0 done" in describe(plan, tmp_path) and "stale " in describe(plan, tmp_path)
-    time.sleep(1.1)  # records finish to the second
     assert run_stages(plan, tmp_path, progress=False) == plan  # the data, then everything made from it
     assert [stage_status(s, tmp_path, by_name) for s in plan] == [DONE, DONE, DONE]
     assert run_stages(plan, tmp_path, progress=False) == []
-    record = tmp_path / training.directory / "stage.json"
-    record.write_text(json.dumps({**json.loads(record.read_text()), "finished": "2999-01-01T00:00:00+00:00"}))
-    # made again after its training, in an emptied folder (its command's mkdir would fail in the old one)
+    path = tmp_path / training.directory / "stage.json"
+    trained = json.loads(path.read_text())
+    path.write_text(json.dumps({**trained, "finished": "2999-01-01T00:00:00+00:00"}))
+    assert stage_status(evaluation, tmp_path, by_name) == DONE  # a clock's reading alone changes nothing
+    path.write_text(json.dumps({**trained, "made": "another making"}))
+    # made again from the new training, in an emptied folder (its command's mkdir would fail in the old one)
     assert run_stages(plan, tmp_path, progress=False) == [evaluation]
+    # records from before the making ids: an input that finished after the stage was made again
+    evaluated_path = tmp_path / evaluation.directory / "stage.json"
+    evaluated = {k: v for k, v in json.loads(evaluated_path.read_text()).items() if k != "made_from"}
+    evaluated_path.write_text(json.dumps(evaluated))
+    old_trained = {k: v for k, v in json.loads(path.read_text()).items() if k != "made"}
+    path.write_text(json.dumps({**old_trained, "finished": evaluated["finished"]}))
+    assert stage_status(evaluation, tmp_path, by_name) == DONE
+    path.write_text(json.dumps({**old_trained, "finished": "2999-01-01T00:00:00+00:00"}))
+    assert stage_status(evaluation, tmp_path, by_name) == STALE
+
+
+def test_an_interrupted_training_of_inputs_made_again_since_starts_over(tmp_path):
+    """A checkpoint trained on data that was made again since is not resumed: the training starts from scratch."""
+    data = python_stage("data", "d")
+    directory = "train/cut-cccccccccc"
+    finish = (
+        f"import pathlib; pathlib.Path('{directory}/train').mkdir(); pathlib.Path('{directory}/train/finished').touch()"
+    )
+    training = Stage("train/cut", "train", (sys.executable, "-c", finish), (data.name,), "c" * 64, directory, 1.0)
+    plan = {stage.name: stage for stage in (data, training)}
+    run_stages([data], tmp_path, progress=False)
+    checkpoint = tmp_path / training.output / "checkpoints" / "last" / "pretrained_model"
+    checkpoint.mkdir(parents=True)
+    (checkpoint / "train_config.json").write_text("{}")
+    attempts = {"codes": [code_fingerprint()], "made_from": runner.inputs_made(training, tmp_path, plan)}
+    (tmp_path / directory / "attempts.json").write_text(json.dumps(attempts))  # killed after its first checkpoint
+    assert stage_status(training, tmp_path, plan) == RESUMABLE
+    shutil.rmtree(tmp_path / data.directory)
+    run_stages([data], tmp_path, progress=False)  # the data made again
+    assert stage_status(training, tmp_path, plan) == PENDING
+    assert run_stages([data, training], tmp_path, progress=False) == [training]
+    assert not checkpoint.exists() and (tmp_path / directory / "train" / "finished").is_file()
 
 
 def test_a_resumable_training_is_charged_the_steps_it_has_left(tmp_path):
@@ -186,10 +220,11 @@ def test_a_tool_left_running_by_a_killed_run_keeps_the_folder_locked(tmp_path):
         "    run_stage(Stage('eval/sleep', 'eval', sleep, (), 'a' * 64, 'eval/sleep-aaaaaaaaaa', 1.0), root)\n"
     )
     parent = psutil.Popen([sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.DEVNULL)
-    deadline = time.monotonic() + 60
-    while not parent.children() and time.monotonic() < deadline:
+    deadline, tools = time.monotonic() + 60, []
+    while not tools and time.monotonic() < deadline:  # the stage's tool, not the git of its code fingerprint
+        tools = [child for child in parent.children() if "time.sleep(120)" in " ".join(child.cmdline())]
         time.sleep(0.1)
-    (tool,) = parent.children()
+    (tool,) = tools
     parent.kill()
     parent.wait(timeout=30)
     assert tool.is_running()

@@ -164,10 +164,10 @@ def test_only_runs_the_stages_of_the_kinds_asked_for(tmp_path, monkeypatch, caps
     assert len(listed) == sum(s.kind == "collect" for s in stages)
     with pytest.raises(SystemExit):
         main(["--plan", "smoke", "--out", str(tmp_path), "--only", "training"])
-    for flag in ("--dry_run", "--only=eval"):
+    for flag in ("--dry_run", "--only=eval", "--max_hours=1"):
         with pytest.raises(SystemExit):
             main(["--plan", "smoke", "--out", str(tmp_path), "--report_only", flag])
-    assert "--report_only runs nothing: it takes neither --dry_run nor --only" in capsys.readouterr().err
+    assert "--report_only runs nothing: it takes none of --dry_run, --only and --max_hours" in capsys.readouterr().err
 
 
 def test_fig4_shows_only_the_scoop_targets_and_a_figure_with_nothing_to_draw_is_removed(tmp_path, monkeypatch):
