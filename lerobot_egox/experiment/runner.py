@@ -137,8 +137,8 @@ def stage_status(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = No
     if stage_record(stage, root) is not None:
         return STALE if plan is not None and stale_inputs(stage, root, plan) else DONE
     if stage.kind == "train" and (root / stage.output / CHECKPOINT / "train_config.json").is_file():
-        attempts = _attempts(stage, root)
-        if plan is not None and attempts is not None and attempts["made_from"] != inputs_made(stage, root, plan):
+        made_from = (_attempts(stage, root) or {}).get("made_from")  # None: not known
+        if plan is not None and made_from is not None and made_from != inputs_made(stage, root, plan):
             return PENDING  # its checkpoint was trained on inputs made again since: start over
         return RESUMABLE
     return PENDING

@@ -27,7 +27,8 @@ from lerobot_egox.scripts.experiment import main
 
 STOCK_TOOLS = {"egox-collect", "egox-merge", "lerobot-train", "lerobot-eval"}
 
-# One worker runs the smoke plan once and these tests on it in file order (the last one interrupts a training).
+# With `make test`'s `--dist loadgroup`, one worker runs the smoke plan once and these tests on it in file order
+# (the last one interrupts a training).
 pytestmark = pytest.mark.xdist_group("smoke_run")
 
 
