@@ -16,7 +16,14 @@ from scipy import stats
 
 from lerobot_egox.atomic_files import copy_atomically, write_text_atomically
 from lerobot_egox.experiment.plans import EVAL_SEED, METHODS
-from lerobot_egox.experiment.runner import DONE, checkpointed_step, stage_record, stage_status, stale_inputs
+from lerobot_egox.experiment.runner import (
+    DONE,
+    checkpointed_step,
+    record_codes,
+    stage_record,
+    stage_status,
+    stale_inputs,
+)
 from lerobot_egox.experiment.stages import CHECKPOINT, Stage
 
 CONFIDENCE = 0.95
@@ -126,9 +133,7 @@ def upstream_codes(stage: Stage, stages: dict[str, Stage], root: Path) -> list[d
             continue
         seen.add(name)
         record = stage_record(stages[name], root) or {}
-        for code in record.get("attempts", [record.get("code")]):
-            if code not in codes:
-                codes.append(code)
+        codes += [code for code in record_codes(record) if code not in codes]
         pending += stages[name].inputs
     return codes
 

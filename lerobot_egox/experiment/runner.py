@@ -92,6 +92,16 @@ def stage_record(stage: Stage, root: Path) -> dict | None:
     return value if value.get("key") == stage.key else None
 
 
+def record_codes(record: dict) -> list[dict | None]:
+    """The code fingerprints a stage's record names, each once: of every attempt (records older than ``attempts``:
+    its ``code``)."""
+    codes: list[dict | None] = []
+    for code in (*record.get("attempts", ()), record.get("code")):
+        if code not in codes:
+            codes.append(code)
+    return codes
+
+
 def _made(record: dict) -> str:
     """What identifies one making of a stage: the id its record holds (older records: when it finished)."""
     return record.get("made", record["finished"])
@@ -150,10 +160,12 @@ def checkpointed_step(stage: Stage, root: Path) -> int | None:
     return int(json.loads(step_file.read_text())["step"]) if step_file.is_file() else None
 
 
-def remaining_estimate_s(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None) -> float:
+def remaining_estimate_s(
+    stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None, status: str | None = None
+) -> float:
     """The estimated seconds ``stage`` still needs: none when done, the share of its steps not yet checkpointed for a
-    resumable training, else its whole estimate."""
-    status = stage_status(stage, root, plan)
+    resumable training, else its whole estimate. ``status``: the stage's :func:`stage_status`, where known."""
+    status = status or stage_status(stage, root, plan)
     if status == DONE:
         return 0.0
     step, steps = (checkpointed_step(stage, root), stage.info.get("steps")) if status == RESUMABLE else (None, None)
@@ -187,7 +199,8 @@ def describe(stages: Sequence[Stage], root: Path, plan_stages: Sequence[Stage] |
     _check_inputs_known(stages, plan)
     lines, pending, done = [], 0.0, 0
     for stage in stages:
-        status, remaining = stage_status(stage, root, plan), remaining_estimate_s(stage, root, plan)
+        status = stage_status(stage, root, plan)
+        remaining = remaining_estimate_s(stage, root, plan, status)
         done += status == DONE
         pending += remaining
         shown = stage.estimate_s if status == DONE else remaining
@@ -248,7 +261,7 @@ def stages_from_other_code(stages: Sequence[Stage], root: Path, current: dict) -
     for stage in stages:
         record = stage_record(stage, root)
         if record is not None:
-            foreign = [code for code in (record.get("code"), *record.get("attempts", ())) if code != current]
+            foreign = [code for code in record_codes(record) if code != current]
             if foreign:
                 other.append((stage, foreign[0]))
     return other
