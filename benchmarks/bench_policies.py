@@ -49,6 +49,7 @@ VARIANTS = {
     "flow": {"action_head": "flow"},
     "chunk_relative": {"action_frame": "chunk_relative"},
     "one_dream_offset": {"dream_offset_sampling": "one"},
+    "inline_teacher": {"dream_teacher_thread": False},
     "compiled": {"compile_model": True},
     # lerobot-train's --policy.use_amp=true: accelerate's bf16 autocast on CPU (torch's CPU autocast dtype), as
     # lerobot-eval's torch.autocast; oneDNN runs bf16 convolutions and matmuls on AMX where the CPU has it.
@@ -205,11 +206,20 @@ def matmul_peak_flops_per_s() -> float:
 
 
 def update_step_flops(bench: _Bench) -> int:
-    """FLOPs of one update step (forward and backward), counted by ``torch.utils.flop_counter``."""
+    """FLOPs of one update step (forward and backward), counted by ``torch.utils.flop_counter``. The counter sees
+    only its own thread, so MXT+'s teachers compute inline for the count."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as counter:
-        bench.train_step(timed=False)
+    config = bench.policy.config
+    threaded = getattr(config, "dream_teacher_thread", False)
+    if threaded:
+        config.dream_teacher_thread = False
+    try:
+        with FlopCounterMode(display=False) as counter:
+            bench.train_step(timed=False)
+    finally:
+        if threaded:
+            config.dream_teacher_thread = True
     return counter.get_total_flops()
 
 
@@ -228,6 +238,7 @@ def _interleave(policy_types: list[str], root: Path, args: argparse.Namespace) -
             (args.compare_action_heads, "flow", ("mxt_plus", "mxt")),
             (args.compare_action_frames, "chunk_relative", ("mxt_plus", "mxt")),
             (args.compare_dream_sampling, "one_dream_offset", ("mxt_plus",)),
+            (args.compare_teacher_thread, "inline_teacher", ("mxt_plus",)),
             (args.compare_compiled, "compiled", ("mxt_plus", "mxt")),
         )
         for flag, variant, types in compared:
@@ -342,6 +353,11 @@ def main(argv: list[str] | None = None) -> None:
         help="also time MXT+ supervising one sampled dream offset per sample (dream_offset_sampling=one)",
     )
     parser.add_argument(
+        "--compare-teacher-thread",
+        action="store_true",
+        help="also time MXT+ with its EMA teachers computing the dreaming targets inline (dream_teacher_thread=false)",
+    )
+    parser.add_argument(
         "--compare-compiled",
         action="store_true",
         help="also time MXT+/MXT under torch.compile (compile_model=true; compiling takes minutes)",
@@ -431,6 +447,9 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
         if "one_dream_offset" in by["mxt_plus"]:
             extra = by["mxt_plus"]["one_dream_offset"]["step_ms"] / by["mxt"]["step_ms"] - 1
             print(f"with one sampled dream offset per sample, dreaming adds {100 * extra:.0f}%")
+        if "inline_teacher" in by["mxt_plus"]:
+            extra = by["mxt_plus"]["inline_teacher"]["step_ms"] / by["mxt"]["step_ms"] - 1
+            print(f"with the EMA teachers inline (no teacher thread), dreaming adds {100 * extra:.0f}%")
         if "compiled" in by["mxt_plus"] and "compiled" in by["mxt"]:
             plus, mxt = by["mxt_plus"]["compiled"], by["mxt"]["compiled"]
             print(

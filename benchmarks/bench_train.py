@@ -40,21 +40,24 @@ REPO_ID = "local/bench_train"
 LOG_WINDOW = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
 # Steps per log window, so that every window lasts a few seconds: MXT+ and MXT take about 0.1 s per step at batch 32
 # on 2 cores, ACT cut down 1 s, ACT at its defaults 4 s.
-LOG_FREQ = {"mxt_plus": 20, "mxt": 20, "act_cpu": 5, "act": 3}
+LOG_FREQ = {"mxt_plus": 20, "mxt_plus_inline": 20, "mxt": 20, "act_cpu": 5, "act": 3}
 DECODERS = ("sparse", "stock")
 
 
 def policy_args(policy: str) -> tuple[str, ...]:
-    """lerobot-train's policy flags of ``policy`` (``act_cpu``: ACT as the cpu plan trains it)."""
+    """lerobot-train's policy flags of ``policy`` (``act_cpu``: ACT as the cpu plan trains it;
+    ``mxt_plus_inline``: MXT+ with its EMA teachers computing inline, not on the teacher thread)."""
     from lerobot_egox.experiment.plans import CPU_POLICY_ARGS
 
+    if policy == "mxt_plus_inline":
+        return (*CPU_POLICY_ARGS["mxt_plus"], "--policy.dream_teacher_thread=false")
     if policy == "act":
         return ("--policy.type=act", "--policy.pretrained_backbone_weights=null")
     if policy == "act_cpu":
         return CPU_POLICY_ARGS["act"]
     if policy in CPU_POLICY_ARGS:
         return CPU_POLICY_ARGS[policy]
-    raise SystemExit(f"unknown policy {policy!r}: mxt_plus, mxt, act_cpu or act")
+    raise SystemExit(f"unknown policy {policy!r}: mxt_plus, mxt_plus_inline, mxt, act_cpu or act")
 
 
 def run_lerobot_train(
@@ -205,6 +208,9 @@ def report(rows: list[dict], args: argparse.Namespace) -> None:
         if "mxt" in best:
             extra = best["mxt"]["samples_per_s"] / mxt_plus - 1.0
             print(f"  dreaming adds {100 * extra:.0f}% to MXT's time per sample")
+            if "mxt_plus_inline" in best:
+                extra = best["mxt"]["samples_per_s"] / best["mxt_plus_inline"]["samples_per_s"] - 1.0
+                print(f"  with the EMA teachers inline (no teacher thread), dreaming adds {100 * extra:.0f}%")
     print(f"\nload average (1, 5, 15 min) at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
@@ -214,7 +220,9 @@ def _int_list(text: str) -> list[int]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policies", default="mxt_plus,mxt,act_cpu,act", help="of mxt_plus, mxt, act_cpu, act")
+    parser.add_argument(
+        "--policies", default="mxt_plus,mxt,act_cpu,act", help="of mxt_plus, mxt_plus_inline, mxt, act_cpu, act"
+    )
     parser.add_argument("--workers", type=_int_list, default=[2], help="DataLoader worker counts, comma-separated")
     parser.add_argument("--threads", type=_int_list, default=[1, 2], help="torch threads; 0: torch's default")
     parser.add_argument("--decoders", default="sparse", help="video decoding: sparse, stock or both (sparse,stock)")

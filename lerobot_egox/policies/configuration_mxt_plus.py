@@ -199,6 +199,9 @@ class MXTPlusConfig(PreTrainedConfig):
     dream_center_momentum: float = 0.9
     # EMA teacher decay alpha: teacher <- alpha * teacher + (1 - alpha) * student after each step.
     ema_decay: float = 0.99
+    # On a CPU, the EMA teachers compute a training step's dreaming targets on a second thread while the student's
+    # tokenizers and trunk run (the same computation, lerobot_egox.policies.teacher_thread); false: inline.
+    dream_teacher_thread: bool = True
 
     # AdamW learning rate of the policy's training preset.
     optimizer_lr: float = 3e-4

@@ -33,6 +33,7 @@ import logging
 import math
 import types
 from collections import deque
+from concurrent.futures import Future
 from typing import Any, NamedTuple
 
 import torch
@@ -58,6 +59,7 @@ from lerobot_egox.policies.flow_head import FlowMatchingExpert
 from lerobot_egox.policies.human_hand import check_human_hand
 from lerobot_egox.policies.model_card import policy_model_card
 from lerobot_egox.policies.slot_tokenizers import SlotTokenizers
+from lerobot_egox.policies.teacher_thread import finished, run_in_background
 from lerobot_egox.policies.token_group import TokenGroup
 from lerobot_egox.statistics import embodiment_stats, embodiments_in_stats, frame_count, valid_stats
 
@@ -693,9 +695,12 @@ class MXTPlusPolicy(PreTrainedPolicy):
         state = norm.normalize_state(state, mask)
         return images, state, mask
 
-    def _encode_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, list[tuple[str, Tensor | None]]]:
-        """Trunk output (B, n_output_tokens, d) for a possibly mixed batch, and the embodiment groups."""
-        groups = self._groups(batch)
+    def _encode_batch(
+        self, batch: dict[str, Tensor], groups: list[tuple[str, Tensor | None]] | None = None
+    ) -> tuple[Tensor, list[tuple[str, Tensor | None]]]:
+        """Trunk output (B, n_output_tokens, d) for a possibly mixed batch, and the embodiment groups (parsed from the
+        batch unless given)."""
+        groups = self._groups(batch) if groups is None else groups
         parts = [(rows, self._tokenize(name, *self._normalised_inputs(name, batch, rows))) for name, rows in groups]
         return self._trunk(TokenGroup.merge_rows(parts, batch[layout.STATE_KEY].shape[0])), groups
 
@@ -880,25 +885,60 @@ class MXTPlusPolicy(PreTrainedPolicy):
         weights = valid.float() + (~valid.any(1, keepdim=True)).float()
         return torch.multinomial(weights, 1).squeeze(1)
 
-    def _dream_loss(self, name: str, hidden: Tensor, batch: dict[str, Tensor], rows: Tensor | None) -> DreamLoss:
-        """Per-sample dreaming loss (mean over valid offsets), which samples have a valid offset, and diagnostics.
-        An offset is valid inside the episode and, for ``dream_target=state``, with a valid dreamed dimension."""
+    def _dream_plan(self, name: str, batch: dict[str, Tensor], rows: Tensor | None) -> DreamPlan:
+        """Which offsets of one embodiment's rows the dreaming loss supervises. An offset is valid inside the episode
+        and, for ``dream_target=state``, with a valid dreamed dimension."""
         mods = self.embodiment_modules[name]
         valid = ~self._dream_pad(batch, rows)
         dims = None
         if self.config.dream_target == "state":
             mask = self._future(batch[layout.STATE_MASK_KEY], rows, None)
             dims = torch.cat([_slot(mask, mask, s, mods.state_slots[s])[1] for s in mods.dream_state_slots()], -1)
-            dims = dims.to(hidden.dtype)
+            dims = dims.to(mask.dtype)
             valid = valid & (dims.sum(-1) > 0)
         chosen = self._chosen_offsets(valid)
         if chosen is not None:
             valid = _pick(valid, chosen)
-        target = self._dream_targets(name, batch, rows, chosen, valid)
+            dims = None if dims is None else _pick(dims, chosen)
+        return DreamPlan(valid, chosen, dims)
+
+    def _start_dream_targets(
+        self, batch: dict[str, Tensor], dreamers: list[tuple[str, Tensor | None]], plans: dict[str, DreamPlan]
+    ) -> Future[dict[str, Tensor]]:
+        """The dreaming targets of every dreaming embodiment's rows (:meth:`_dream_targets` at their plans). With
+        latent targets on a CPU and ``dream_teacher_thread``, the EMA teachers compute them on the teacher thread
+        while the caller goes on; else they are computed now."""
+        device = batch[layout.STATE_KEY].device
+
+        def targets() -> dict[str, Tensor]:
+            return {
+                name: self._dream_targets(name, batch, rows, plans[name].chosen, plans[name].valid)
+                for name, rows in dreamers
+            }
+
+        if self.config.dream_teacher_thread and self.teachers and device.type == "cpu":
+            return run_in_background(targets, device.type)
+        return finished(targets())
+
+    def _dream_loss(
+        self,
+        name: str,
+        hidden: Tensor,
+        batch: dict[str, Tensor],
+        rows: Tensor | None,
+        plan: DreamPlan | None = None,
+        target: Tensor | None = None,
+    ) -> DreamLoss:
+        """Per-sample dreaming loss (mean over valid offsets), which samples have a valid offset, and diagnostics, at
+        ``plan`` (default: drawn now, :meth:`_dream_plan`) against ``target`` (default: computed now)."""
+        mods = self.embodiment_modules[name]
+        plan = self._dream_plan(name, batch, rows) if plan is None else plan
+        valid, chosen, dims = plan
+        if target is None:
+            target = self._dream_targets(name, batch, rows, chosen, valid)
         pred = mods.dream_expert(hidden.flatten(1)).view(target.shape[0], len(self.config.dream_offsets), -1)
         if chosen is not None:
             pred = _pick(pred, chosen)
-            dims = None if dims is None else _pick(dims, chosen)
         if dims is None:
             per_offset = self._latent_loss(pred, target)
             with torch.no_grad():
@@ -952,7 +992,15 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 f"{self.name} with dreaming needs observations at the dream offsets: train through lerobot-train "
                 "(which loads them from observation_delta_indices) or pass (B, 1 + len(dream_offsets), ...) inputs"
             )
-        hidden, groups = self._encode_batch(batch)
+        groups = self._groups(batch)
+        dreamers = [
+            (name, rows)
+            for name, rows in groups
+            if self.config.dreaming and self.embodiment_modules[name].dream_expert is not None
+        ]
+        plans = {name: self._dream_plan(name, batch, rows) for name, rows in dreamers}
+        dream_targets = self._start_dream_targets(batch, dreamers, plans)
+        hidden, _ = self._encode_batch(batch, groups)
         target_valid = self._target_valid(batch)
         zeros = hidden.new_zeros(hidden.shape[0])
         per = {key: zeros for key in ("action", "action_ok", "weight", "dream", "dream_ok", "dream_weight", "const")}
@@ -962,8 +1010,8 @@ class MXTPlusPolicy(PreTrainedPolicy):
             losses, ok = self._action_loss(name, group_hidden, batch, rows, target_valid)
             weight = self.embodiment_weight(name)
             group = {"action": losses, "action_ok": ok.to(losses.dtype), "weight": torch.full_like(losses, weight)}
-            if self.config.dreaming and self.embodiment_modules[name].dream_expert is not None:
-                dreamt = self._dream_loss(name, group_hidden, batch, rows)
+            if name in plans:
+                dreamt = self._dream_loss(name, group_hidden, batch, rows, plans[name], dream_targets.result()[name])
                 dream_weight = self.config.dream_loss_weights.get(name, self.config.dream_loss_weight)
                 group |= {
                     "dream": dreamt.per_sample,
@@ -1039,6 +1087,16 @@ def with_embodiment_stats(dataset_stats: dict | None, dataset_meta: Any | None) 
         return dataset_stats
     derived = embodiment_stats(read_data_tables(dataset_meta.root))
     return {**dataset_stats, **derived}
+
+
+class DreamPlan(NamedTuple):
+    """The offsets one embodiment's rows are supervised at: which are valid (n, K) (n, 1 at a ``chosen`` offset
+    index per row, with ``dream_offset_sampling=one``; None: every offset), and in state mode which dreamed
+    dimensions are (n, K or 1, D)."""
+
+    valid: Tensor
+    chosen: Tensor | None
+    dims: Tensor | None
 
 
 class DreamLoss(NamedTuple):

@@ -7,6 +7,7 @@ import itertools
 import json
 import logging
 import shutil
+import threading
 
 import numpy as np
 import pytest
@@ -181,6 +182,38 @@ def test_ema_teacher_moves_by_the_decay_and_gets_no_gradient(two_embodiment_data
     policy.update()
     for t_old, s_new, t_new in zip(before, student, teacher.parameters(), strict=True):
         torch.testing.assert_close(t_new, 0.9 * t_old + 0.1 * s_new, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("dream_offset_sampling", ["all", "one"])
+def test_the_teacher_thread_gives_the_inline_training_step(two_embodiment_dataset, dream_offset_sampling):
+    """On a CPU the teachers encode the future frames on the teacher thread, and the step (loss, logged values,
+    gradients, dreaming centres) is the one computed inline, random shift and sampled offsets included."""
+    threaded = build_policy(two_embodiment_dataset, dream_offset_sampling=dream_offset_sampling).train()
+    inline = build_policy(
+        two_embodiment_dataset, dream_offset_sampling=dream_offset_sampling, dream_teacher_thread=False
+    ).train()
+    inline.load_state_dict(threaded.state_dict())
+    batch = _mixed_batch(threaded, two_embodiment_dataset)
+    steps = {}
+    for name, policy in (("threaded", threaded), ("inline", inline)):
+        threads = []
+
+        def note_thread(*_, seen=threads) -> None:
+            seen.append(threading.current_thread().name)
+
+        hooks = [t["image_encoder"].register_forward_pre_hook(note_thread) for t in policy.teachers.values()]
+        torch.manual_seed(1)
+        loss, info = policy.forward(batch)
+        loss.backward()
+        for hook in hooks:
+            hook.remove()
+        grads = {key: p.grad for key, p in policy.named_parameters() if p.grad is not None}
+        centres = {key: centre.mean.clone() for key, centre in policy.dream_centers.items()}
+        steps[name] = (loss, info, grads, centres, threads)
+    assert len(steps["threaded"][4]) == 2 and all(t.startswith("egox-teacher") for t in steps["threaded"][4])
+    assert steps["inline"][4] == [threading.current_thread().name] * 2
+    for threaded_part, inline_part in zip(steps["threaded"][:4], steps["inline"][:4], strict=True):
+        torch.testing.assert_close(threaded_part, inline_part, atol=0, rtol=0)
 
 
 def test_optimizer_groups_take_the_trainable_parameters_with_fused_kernels(two_embodiment_dataset):
