@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from huggingface_hub import ModelCard
 from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
+from safetensors import safe_open
 from torch import Tensor, nn
 from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
 
@@ -577,6 +578,20 @@ class MXTPlusPolicy(PreTrainedPolicy):
         if dataset_stats is not None:
             policy.set_embodiment_stats(with_embodiment_stats(dataset_stats, kwargs.get("dataset_meta")))
         return policy
+
+    @classmethod
+    def _load_as_safetensor(cls, model: Any, model_file: str, map_location: str, strict: bool) -> Any:
+        """LeRobot's loading, then every EMA teacher that the checkpoint lacks (one trained with ``dreaming=false``,
+        finetuned with dreaming) starts as a copy of its loaded student, as a new policy's teachers start as copies
+        of theirs."""
+        model = super()._load_as_safetensor(model, model_file, map_location, strict)
+        with safe_open(model_file, framework="pt") as checkpoint:
+            saved = set(checkpoint.keys())
+        for name, teacher in model.teachers.items():
+            if not any(key.startswith(f"teachers.{name}.") for key in saved):
+                student = model.embodiment_modules[name].teacher_modules()
+                teacher.load_state_dict(student.state_dict())
+        return model
 
     def get_optim_params(self) -> list[dict]:
         """One parameter group of the trainable parameters (the EMA teachers are not), asking for torch's fused

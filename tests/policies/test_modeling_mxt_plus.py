@@ -12,6 +12,7 @@ import threading
 import numpy as np
 import pytest
 import torch
+from lerobot.configs import PreTrainedConfig
 from mxt_testing import build_policy, dataset_meta, training_batches
 
 from lerobot_egox import layout
@@ -585,6 +586,35 @@ def test_finetune_from_pretrained_keeps_known_weights_and_takes_new_stats(
     plain = MXTPlusPolicy.from_pretrained(tmp_path / "pretrained")
     for key, value in plain.state_dict().items():
         assert torch.equal(value, reference[key]), key
+
+
+def test_finetuning_into_dreaming_starts_each_missing_teacher_as_its_loaded_student(two_embodiment_dataset, tmp_path):
+    """A checkpoint without teachers (trained with dreaming=false) finetuned with dreaming: each teacher copies the
+    student loaded from the checkpoint, not the random weights the policy was constructed with."""
+    build_policy(two_embodiment_dataset, dreaming=False).save_pretrained(tmp_path / "plain")
+    config = PreTrainedConfig.from_pretrained(tmp_path / "plain")
+    config.dreaming = True
+    torch.manual_seed(1)  # construction weights unlike the saved ones
+    tuned = MXTPlusPolicy.from_pretrained(tmp_path / "plain", config=config)
+    assert set(tuned.teachers) == {"g1", "xarm7"}
+    for name, teacher in tuned.teachers.items():
+        student = tuned.embodiment_modules[name].teacher_modules().state_dict()
+        for key, value in teacher.state_dict().items():
+            assert torch.equal(value, student[key]), f"{name}: {key}"
+    # A checkpoint with teachers keeps its own (they differ from the students after a step and an EMA update).
+    latent = build_policy(two_embodiment_dataset).train()
+    loss, _ = latent.forward(_mixed_batch(latent, two_embodiment_dataset))
+    loss.backward()
+    torch.optim.SGD(latent.get_optim_params(), lr=0.1).step()
+    latent.update()
+    latent.save_pretrained(tmp_path / "latent")
+    loaded = MXTPlusPolicy.from_pretrained(tmp_path / "latent")
+    for key, value in loaded.teachers.state_dict().items():
+        assert torch.equal(value, latent.teachers.state_dict()[key]), key
+    assert not torch.equal(
+        loaded.teachers["xarm7"]["embodiment_tokenizer"].out[1].weight,
+        loaded.embodiment_modules["xarm7"].embodiment_tokenizer.out[1].weight,
+    )
 
 
 def test_temporal_ensembling_starts_from_the_first_chunk(two_embodiment_dataset):
