@@ -192,16 +192,22 @@ def _measure(policy_type: str, root: Path, args: argparse.Namespace) -> dict:
 
 
 def matmul_peak_flops_per_s() -> float:
-    """This process's best fp32 matmul rate at its torch thread count, FLOP/s: the denominator of the MFU."""
+    """The machine's best fp32 matmul rate on all its cores, FLOP/s: the denominator of the MFU (all cores, since
+    MXT+'s teacher thread lets a step use a core beyond the process's torch threads)."""
     import torch
 
-    a, b = torch.randn(MATMUL_PEAK_SIZE, MATMUL_PEAK_SIZE), torch.randn(MATMUL_PEAK_SIZE, MATMUL_PEAK_SIZE)
-    torch.mm(a, b)
-    best = float("inf")
-    for _ in range(MATMUL_PEAK_REPEATS):
-        start = time.perf_counter()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(os.cpu_count() or threads)
+    try:
+        a, b = torch.randn(MATMUL_PEAK_SIZE, MATMUL_PEAK_SIZE), torch.randn(MATMUL_PEAK_SIZE, MATMUL_PEAK_SIZE)
         torch.mm(a, b)
-        best = min(best, time.perf_counter() - start)
+        best = float("inf")
+        for _ in range(MATMUL_PEAK_REPEATS):
+            start = time.perf_counter()
+            torch.mm(a, b)
+            best = min(best, time.perf_counter() - start)
+    finally:
+        torch.set_num_threads(threads)
     return 2 * MATMUL_PEAK_SIZE**3 / best
 
 
@@ -429,8 +435,9 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
         )
     print(
         f"MFU: the update step's FLOPs (torch.utils.flop_counter, forward and backward) per step time, over this "
-        f"process's best fp32 matmul rate ({results[0]['matmul_peak_gflop_per_s']:.0f} GFLOP/s, "
-        f"{MATMUL_PEAK_SIZE}x{MATMUL_PEAK_SIZE}, {results[0]['torch_threads']} threads; target >= 40%)"
+        f"machine's best fp32 matmul rate ({results[0]['matmul_peak_gflop_per_s']:.0f} GFLOP/s, "
+        f"{MATMUL_PEAK_SIZE}x{MATMUL_PEAK_SIZE}, all {os.cpu_count()} cores; the steps ran on "
+        f"{results[0]['torch_threads']} torch threads; target >= 40%)"
     )
     by = {r["policy"]: r for r in results}
     if "mxt_plus" in by and "act" in by:

@@ -60,7 +60,7 @@ from lerobot_egox.policies.flow_head import FlowMatchingExpert
 from lerobot_egox.policies.human_hand import check_human_hand
 from lerobot_egox.policies.model_card import policy_model_card
 from lerobot_egox.policies.slot_tokenizers import SlotTokenizers
-from lerobot_egox.policies.teacher_thread import finished, run_in_background
+from lerobot_egox.policies.teacher_thread import awaited_on_error, finished, run_in_background
 from lerobot_egox.policies.token_group import TokenGroup
 from lerobot_egox.statistics import embodiment_stats, embodiments_in_stats, frame_count, valid_stats
 
@@ -909,7 +909,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
         if self.config.dream_target == "state":
             mask = self._future(batch[layout.STATE_MASK_KEY], rows, None)
             dims = torch.cat([_slot(mask, mask, s, mods.state_slots[s])[1] for s in mods.dream_state_slots()], -1)
-            dims = dims.to(mask.dtype)
+            dims = dims.float()
             valid = valid & (dims.sum(-1) > 0)
         chosen = self._chosen_offsets(valid)
         if chosen is not None:
@@ -931,7 +931,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
                 for name, rows in dreamers
             }
 
-        if self.config.dream_teacher_thread and self.teachers and device.type == "cpu":
+        if dreamers and self.config.dream_teacher_thread and self.teachers and device.type == "cpu":
             return run_in_background(targets, device.type)
         return finished(targets())
 
@@ -1015,6 +1015,19 @@ class MXTPlusPolicy(PreTrainedPolicy):
         ]
         plans = {name: self._dream_plan(name, batch, rows) for name, rows in dreamers}
         dream_targets = self._start_dream_targets(batch, dreamers, plans)
+        with awaited_on_error(dream_targets):
+            return self._losses(batch, groups, plans, dream_targets, reduction)
+
+    def _losses(
+        self,
+        batch: dict[str, Tensor],
+        groups: list[tuple[str, Tensor | None]],
+        plans: dict[str, DreamPlan],
+        dream_targets: Future[dict[str, Tensor]],
+        reduction: str,
+    ) -> tuple[Tensor, dict]:
+        """The student's forward and the losses of :meth:`forward`, with the dreaming embodiments' ``plans`` and
+        the ``dream_targets`` being computed for them."""
         hidden, _ = self._encode_batch(batch, groups)
         target_valid = self._target_valid(batch)
         zeros = hidden.new_zeros(hidden.shape[0])

@@ -8,6 +8,7 @@ import json
 import logging
 import shutil
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -185,10 +186,11 @@ def test_ema_teacher_moves_by_the_decay_and_gets_no_gradient(two_embodiment_data
         torch.testing.assert_close(t_new, 0.9 * t_old + 0.1 * s_new, atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("dream_offset_sampling", ["all", "one"])
-def test_the_teacher_thread_gives_the_inline_training_step(two_embodiment_dataset, dream_offset_sampling):
+@pytest.mark.parametrize(("dream_offset_sampling", "autocast"), [("all", False), ("one", False), ("all", True)])
+def test_the_teacher_thread_gives_the_inline_training_step(two_embodiment_dataset, dream_offset_sampling, autocast):
     """On a CPU the teachers encode the future frames on the teacher thread, and the step (loss, logged values,
-    gradients, dreaming centres) is the one computed inline, random shift and sampled offsets included."""
+    gradients, dreaming centres) is the one computed inline, random shift and sampled offsets included, under bf16
+    autocast too."""
     threaded = build_policy(two_embodiment_dataset, dream_offset_sampling=dream_offset_sampling).train()
     inline = build_policy(
         two_embodiment_dataset, dream_offset_sampling=dream_offset_sampling, dream_teacher_thread=False
@@ -204,7 +206,8 @@ def test_the_teacher_thread_gives_the_inline_training_step(two_embodiment_datase
 
         hooks = [t["image_encoder"].register_forward_pre_hook(note_thread) for t in policy.teachers.values()]
         torch.manual_seed(1)
-        loss, info = policy.forward(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            loss, info = policy.forward(batch)
         loss.backward()
         for hook in hooks:
             hook.remove()
@@ -215,6 +218,29 @@ def test_the_teacher_thread_gives_the_inline_training_step(two_embodiment_datase
     assert steps["inline"][4] == [threading.current_thread().name] * 2
     for threaded_part, inline_part in zip(steps["threaded"][:4], steps["inline"][:4], strict=True):
         torch.testing.assert_close(threaded_part, inline_part, atol=0, rtol=0)
+
+
+def test_a_failed_training_step_waits_for_its_teachers(two_embodiment_dataset, monkeypatch):
+    """A forward that fails after handing the teachers their job returns only when the job is done, so that no
+    dreaming centre moves after the caller has seen the error."""
+    policy = build_policy(two_embodiment_dataset).train()
+    batch = _mixed_batch(policy, two_embodiment_dataset)
+    finished_jobs = []
+
+    def slow_teacher(*_) -> None:
+        time.sleep(0.3)
+        finished_jobs.append(threading.current_thread().name)
+
+    for teacher in policy.teachers.values():
+        teacher["embodiment_tokenizer"].register_forward_hook(slow_teacher)
+
+    def fail(_batch):
+        raise ValueError("not this dataset's batch")
+
+    monkeypatch.setattr(policy, "_target_valid", fail)
+    with pytest.raises(ValueError, match="not this dataset's batch"):
+        policy.forward(batch)
+    assert len(finished_jobs) == 2 and all(name.startswith("egox-teacher") for name in finished_jobs)
 
 
 def test_optimizer_groups_take_the_trainable_parameters_with_fused_kernels(two_embodiment_dataset):

@@ -1,14 +1,17 @@
-"""The teacher thread: the caller's autocast carried over, errors raised to the caller, a working thread after fork."""
+"""The teacher thread: the caller's autocast and thread count carried over, the caller's cast cache kept, errors
+raised to the caller and a failed caller waiting for its job, a working thread after fork."""
 
 from __future__ import annotations
 
 import multiprocessing
 import threading
+import time
 
 import pytest
 import torch
+import torch.nn.functional as F
 
-from lerobot_egox.policies.teacher_thread import finished, run_in_background
+from lerobot_egox.policies.teacher_thread import awaited_on_error, finished, run_in_background
 
 RESULT_TIMEOUT_S = 30
 
@@ -24,6 +27,44 @@ def test_runs_on_its_own_thread_under_the_callers_autocast():
     assert name.startswith("egox-teacher") and name != threading.current_thread().name
     enabled, _, _ = run_in_background(_autocast_seen, "cpu").result(RESULT_TIMEOUT_S)
     assert not enabled
+
+
+def test_leaves_the_callers_autocast_cast_cache_alone():
+    """Within one autocast region a weight is cast once; a job on the thread must not clear that cache."""
+    weight, inputs = torch.randn(4, 4, requires_grad=True), torch.randn(2, 4)
+
+    def cast_of(output: torch.Tensor):
+        return output.grad_fn.next_functions[1][0].next_functions[0][0]  # mm <- t <- the cast of the weight
+
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        first = F.linear(inputs, weight)
+        run_in_background(lambda: F.linear(inputs, inputs), "cpu").result(RESULT_TIMEOUT_S)
+        second = F.linear(inputs, weight)
+    assert cast_of(first) is cast_of(second)
+
+
+def test_runs_with_the_callers_torch_thread_count():
+    before = torch.get_num_threads()
+    try:
+        for count in (1, 2, 1):
+            torch.set_num_threads(count)
+            assert run_in_background(torch.get_num_threads, "cpu").result(RESULT_TIMEOUT_S) == count
+            assert torch.get_num_threads() == count
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_failing_caller_waits_for_its_job():
+    done = []
+
+    def slow() -> None:
+        time.sleep(0.5)
+        done.append(True)
+
+    job = run_in_background(slow, "cpu")
+    with pytest.raises(ValueError, match="student failed"), awaited_on_error(job):
+        raise ValueError("student failed")
+    assert done == [True]
 
 
 def test_an_error_reaches_the_caller():
