@@ -192,12 +192,12 @@ def _measure(policy_type: str, root: Path, args: argparse.Namespace) -> dict:
 
 
 def matmul_peak_flops_per_s() -> float:
-    """The machine's best fp32 matmul rate on all its cores, FLOP/s: the denominator of the MFU (all cores, since
-    MXT+'s teacher thread lets a step use a core beyond the process's torch threads)."""
+    """The machine's best fp32 matmul rate on all the cores this process may use, FLOP/s: the denominator of the MFU
+    (all of them, since MXT+'s teacher thread lets a step use a core beyond the process's torch threads)."""
     import torch
 
     threads = torch.get_num_threads()
-    torch.set_num_threads(os.cpu_count() or threads)
+    torch.set_num_threads(len(os.sched_getaffinity(0)))
     try:
         a, b = torch.randn(MATMUL_PEAK_SIZE, MATMUL_PEAK_SIZE), torch.randn(MATMUL_PEAK_SIZE, MATMUL_PEAK_SIZE)
         torch.mm(a, b)
@@ -436,7 +436,7 @@ def _report(results: list[dict], args: argparse.Namespace) -> None:
     print(
         f"MFU: the update step's FLOPs (torch.utils.flop_counter, forward and backward) per step time, over this "
         f"machine's best fp32 matmul rate ({results[0]['matmul_peak_gflop_per_s']:.0f} GFLOP/s, "
-        f"{MATMUL_PEAK_SIZE}x{MATMUL_PEAK_SIZE}, all {os.cpu_count()} cores; the steps ran on "
+        f"{MATMUL_PEAK_SIZE}x{MATMUL_PEAK_SIZE}, all {len(os.sched_getaffinity(0))} usable cores; the steps ran on "
         f"{results[0]['torch_threads']} torch threads; target >= 40%)"
     )
     by = {r["policy"]: r for r in results}

@@ -581,16 +581,17 @@ class MXTPlusPolicy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model: Any, model_file: str, map_location: str, strict: bool) -> Any:
-        """LeRobot's loading, then every EMA teacher that the checkpoint lacks (one trained with ``dreaming=false``,
-        finetuned with dreaming) starts as a copy of its loaded student, as a new policy's teachers start as copies
-        of theirs."""
+        """LeRobot's loading, then every EMA-teacher weight that the checkpoint lacks (a checkpoint trained with
+        ``dreaming=false``, or with fewer ``dream_sources``, finetuned with more) starts as a copy of its loaded
+        student's, as a new policy's teachers start as copies of their students."""
         model = super()._load_as_safetensor(model, model_file, map_location, strict)
         with safe_open(model_file, framework="pt") as checkpoint:
             saved = set(checkpoint.keys())
         for name, teacher in model.teachers.items():
-            if not any(key.startswith(f"teachers.{name}.") for key in saved):
-                student = model.embodiment_modules[name].teacher_modules()
-                teacher.load_state_dict(student.state_dict())
+            student = model.embodiment_modules[name].teacher_modules().state_dict()
+            missing = {key: value for key, value in student.items() if f"teachers.{name}.{key}" not in saved}
+            if missing:
+                teacher.load_state_dict(missing, strict=False)
         return model
 
     def get_optim_params(self) -> list[dict]:

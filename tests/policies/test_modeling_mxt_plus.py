@@ -18,10 +18,12 @@ from mxt_testing import build_policy, dataset_meta, training_batches
 
 from lerobot_egox import layout
 from lerobot_egox.embodiments import get_embodiment
+from lerobot_egox.policies.configuration_mxt_plus import DREAM_IMAGE_SOURCE, DREAM_STATE_SOURCES
 from lerobot_egox.policies.modeling_mxt_plus import ACTION_PAD_KEY, COMPILED_METHODS, MXTPlusPolicy, MXTPolicy
 from lerobot_egox.statistics import valid_stats
 
 ATOL = 1e-5
+RESULT_TIMEOUT_S = 30
 
 
 def _rows(batch: dict, rows) -> dict:
@@ -226,8 +228,10 @@ def test_a_failed_training_step_waits_for_its_teachers(two_embodiment_dataset, m
     policy = build_policy(two_embodiment_dataset).train()
     batch = _mixed_batch(policy, two_embodiment_dataset)
     finished_jobs = []
+    failed = threading.Event()
 
-    def slow_teacher(*_) -> None:
+    def slow_teacher(*_) -> None:  # finishes only after the training thread has failed
+        failed.wait(RESULT_TIMEOUT_S)
         time.sleep(0.3)
         finished_jobs.append(threading.current_thread().name)
 
@@ -235,6 +239,7 @@ def test_a_failed_training_step_waits_for_its_teachers(two_embodiment_dataset, m
         teacher["embodiment_tokenizer"].register_forward_hook(slow_teacher)
 
     def fail(_batch):
+        failed.set()
         raise ValueError("not this dataset's batch")
 
     monkeypatch.setattr(policy, "_target_valid", fail)
@@ -614,16 +619,28 @@ def test_finetune_from_pretrained_keeps_known_weights_and_takes_new_stats(
         assert torch.equal(value, reference[key]), key
 
 
-def test_finetuning_into_dreaming_starts_each_missing_teacher_as_its_loaded_student(two_embodiment_dataset, tmp_path):
-    """A checkpoint without teachers (trained with dreaming=false) finetuned with dreaming: each teacher copies the
-    student loaded from the checkpoint, not the random weights the policy was constructed with."""
-    build_policy(two_embodiment_dataset, dreaming=False).save_pretrained(tmp_path / "plain")
-    config = PreTrainedConfig.from_pretrained(tmp_path / "plain")
-    config.dreaming = True
+@pytest.mark.parametrize(
+    ("saved", "finetuned"),
+    [
+        ({"dreaming": False}, {"dreaming": True}),
+        ({"dream_sources": [DREAM_IMAGE_SOURCE]}, {"dream_sources": [DREAM_IMAGE_SOURCE, *DREAM_STATE_SOURCES]}),
+    ],
+)
+def test_finetuning_into_dreaming_starts_each_missing_teacher_weight_as_its_loaded_student(
+    two_embodiment_dataset, tmp_path, saved, finetuned
+):
+    """A checkpoint without teachers (dreaming=false), or whose teachers lack the joint encoders (image-only
+    dreaming), finetuned with them: each missing teacher weight copies the student's loaded from the checkpoint,
+    not the random weights the policy was constructed with."""
+    build_policy(two_embodiment_dataset, **saved).save_pretrained(tmp_path / "saved")
+    config = PreTrainedConfig.from_pretrained(tmp_path / "saved")
+    for field, value in finetuned.items():
+        setattr(config, field, value)
     torch.manual_seed(1)  # construction weights unlike the saved ones
-    tuned = MXTPlusPolicy.from_pretrained(tmp_path / "plain", config=config)
+    tuned = MXTPlusPolicy.from_pretrained(tmp_path / "saved", config=config)
     assert set(tuned.teachers) == {"g1", "xarm7"}
     for name, teacher in tuned.teachers.items():
+        assert "slot_encoders" in teacher
         student = tuned.embodiment_modules[name].teacher_modules().state_dict()
         for key, value in teacher.state_dict().items():
             assert torch.equal(value, student[key]), f"{name}: {key}"
