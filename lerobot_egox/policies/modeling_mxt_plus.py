@@ -936,22 +936,11 @@ class MXTPlusPolicy(PreTrainedPolicy):
             return run_in_background(targets, device.type)
         return finished(targets())
 
-    def _dream_loss(
-        self,
-        name: str,
-        hidden: Tensor,
-        batch: dict[str, Tensor],
-        rows: Tensor | None,
-        plan: DreamPlan | None = None,
-        target: Tensor | None = None,
-    ) -> DreamLoss:
-        """Per-sample dreaming loss (mean over valid offsets), which samples have a valid offset, and diagnostics, at
-        ``plan`` (default: drawn now, :meth:`_dream_plan`) against ``target`` (default: computed now)."""
+    def _dream_loss(self, name: str, hidden: Tensor, plan: DreamPlan, target: Tensor) -> DreamLoss:
+        """Per-sample dreaming loss (mean over valid offsets), which samples have a valid offset, and diagnostics, of
+        one embodiment's rows at ``plan`` (:meth:`_dream_plan`) against their ``target``."""
         mods = self.embodiment_modules[name]
-        plan = self._dream_plan(name, batch, rows) if plan is None else plan
         valid, chosen, dims = plan
-        if target is None:
-            target = self._dream_targets(name, batch, rows, chosen, valid)
         pred = mods.dream_expert(hidden.flatten(1)).view(target.shape[0], len(self.config.dream_offsets), -1)
         if chosen is not None:
             pred = _pick(pred, chosen)
@@ -1040,7 +1029,7 @@ class MXTPlusPolicy(PreTrainedPolicy):
             weight = self.embodiment_weight(name)
             group = {"action": losses, "action_ok": ok.to(losses.dtype), "weight": torch.full_like(losses, weight)}
             if name in plans:
-                dreamt = self._dream_loss(name, group_hidden, batch, rows, plans[name], dream_targets.result()[name])
+                dreamt = self._dream_loss(name, group_hidden, plans[name], dream_targets.result()[name])
                 dream_weight = self.config.dream_loss_weights.get(name, self.config.dream_loss_weight)
                 group |= {
                     "dream": dreamt.per_sample,

@@ -55,6 +55,14 @@ def batch(policy, two_embodiment_dataset):
     return _mixed_batch(policy, two_embodiment_dataset)
 
 
+def _dream_loss(policy, name: str, hidden: torch.Tensor, batch: dict, rows):
+    """The dreaming loss of one embodiment's ``rows`` of ``batch`` at ``hidden``, drawn and computed as a training
+    step does it."""
+    plan = policy._dream_plan(name, batch, rows)
+    target = policy._start_dream_targets(batch, [(name, rows)], {name: plan}).result()[name]
+    return policy._dream_loss(name, hidden, plan, target)
+
+
 def _slot_dims(slot: str, embodiment: str) -> slice:
     start = layout.STATE.offsets[slot].start
     return slice(start, start + get_embodiment(embodiment).slot_sizes(layout.STATE_KEY)[slot])
@@ -355,9 +363,9 @@ def test_one_sampled_dream_offset_is_the_loss_of_that_offset_at_a_kth_of_the_tea
     hidden = torch.randn(n, every.config.n_output_tokens, every.config.dim_model)
     seen = []
     hook = one.teachers["xarm7"]["image_encoder"].register_forward_pre_hook(lambda _, args: seen.append(args[0]))
-    sampled = one._dream_loss("xarm7", hidden, batch, rows)
+    sampled = _dream_loss(one, "xarm7", hidden, batch, rows)
     hook.remove()
-    reference = every._dream_loss("xarm7", hidden, batch, rows)
+    reference = _dream_loss(every, "xarm7", hidden, batch, rows)
     assert seen[0].shape[0] == n  # not n * K
     torch.testing.assert_close(seen[0], batch[layout.IMAGE_KEY][rows, 1 + only], atol=0, rtol=0)
     assert sampled.ok.all() and reference.ok.all()
@@ -376,7 +384,10 @@ def test_state_dreaming_draws_only_offsets_with_a_valid_dreamed_dimension(two_em
     batch[layout.STATE_MASK_KEY] = mask
     hidden = torch.randn(rows.shape[0], policy.config.n_output_tokens, policy.config.dim_model)
     for _ in range(8):
-        assert policy._dream_loss("xarm7", hidden, batch, rows).ok.all()
+        assert _dream_loss(policy, "xarm7", hidden, batch, rows).ok.all()
+        plan = policy._dream_plan("xarm7", batch, rows)
+        assert (plan.chosen == 1).all(), "drew the offset with nothing to dream"
+        assert plan.valid.all() and (plan.dims.sum(-1) > 0).all()
 
 
 @pytest.mark.slow  # compiling takes minutes on 2 cores
