@@ -7,14 +7,19 @@ asked for. A run's samples/s is LeRobot's own ``smp/s`` formula, batch / (``updt
 windows after the first (start-up), recomputed from the logged times because ``smp/s`` is printed rounded to an
 integer. Peak memory (MiB) is the largest proportional set size (PSS: shared pages split between the processes) summed
 over the run's process tree (lerobot-train and its DataLoader workers), sampled every 0.5 s. ``--decoders
-sparse,stock`` also runs every setting with LeRobot's own video decoding (``LEROBOT_EGOX_STOCK_VIDEO_DECODER=1``)
-next to the sparse decoding that importing ``lerobot_egox`` installs, both with LeRobot's pyav backend
-(``--dataset.video_backend=pyav``); otherwise LeRobot's default backend decodes, which the report names.
+sparse,uncached,stock`` also runs every setting with the sparse decoding that importing ``lerobot_egox`` installs but
+its decoded-frame cache off (``LEROBOT_EGOX_FRAME_CACHE_MB=0``), and with LeRobot's own video decoding
+(``LEROBOT_EGOX_STOCK_VIDEO_DECODER=1``), all with LeRobot's pyav backend (``--dataset.video_backend=pyav``);
+otherwise LeRobot's default backend decodes, which the report names. The frame cache serves a frame from memory once
+a worker has decoded it: the generated dataset's default 800 frames are all decoded within the first windows, so its
+windows show the cache's steady state. ``--dataset`` trains on a dataset of your own instead (real video, larger
+than the generated one's flat shades, costs more to decode).
 
     .venv/bin/python benchmarks/bench_train.py                                  # 2 workers, 1 and 2 threads
     .venv/bin/python benchmarks/bench_train.py --workers 4 --threads 0          # LeRobot's defaults
     .venv/bin/python benchmarks/bench_train.py --policies mxt_plus,mxt --rounds 3 --json out.json
     .venv/bin/python benchmarks/bench_train.py --policies mxt_plus,mxt --threads 1 --decoders sparse,stock
+    .venv/bin/python benchmarks/bench_train.py --policies mxt_plus,mxt --threads 1 --decoders sparse,uncached
 
 ``--threads 0`` leaves ``OMP_NUM_THREADS`` unset (torch then uses one thread per core).
 """
@@ -41,7 +46,7 @@ LOG_WINDOW = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
 # Steps per log window, so that every window lasts a few seconds: MXT+ and MXT take about 0.1 s per step at batch 32
 # on 2 cores, ACT cut down 1 s, ACT at its defaults 4 s.
 LOG_FREQ = {"mxt_plus": 20, "mxt_plus_inline": 20, "mxt": 20, "act_cpu": 5, "act": 3}
-DECODERS = ("sparse", "stock")
+DECODERS = ("sparse", "uncached", "stock")
 
 
 def policy_args(policy: str) -> tuple[str, ...]:
@@ -73,19 +78,23 @@ def run_lerobot_train(
         policy_args(policy),
         steps=log_freq * (args.windows + 1),
         batch_size=args.batch_size,
-        repo_id=REPO_ID,
+        repo_id=REPO_ID if args.dataset is None else f"local/{root.name}",
         num_workers=workers,
         log_freq=log_freq,
     )
     command.append("--save_checkpoint=false")
+    from lerobot_egox.decoded_frame_cache import BUDGET_ENV
     from lerobot_egox.sparse_video_decoding import PYAV_BACKEND, STOCK_DECODER_ENV
 
     if len(args.decoders) > 1:
         command.append(f"--dataset.video_backend={PYAV_BACKEND}")  # the decoders compared are pyav's
     env = dict(os.environ)
     env.pop(STOCK_DECODER_ENV, None)
+    env.pop(BUDGET_ENV, None)
     if decoder == "stock":
         env[STOCK_DECODER_ENV] = "1"
+    elif decoder == "uncached":
+        env[BUDGET_ENV] = "0"
     if threads:
         env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
     else:
@@ -104,12 +113,14 @@ def run_lerobot_train(
 
 def steady_throughput(log: str, batch_size: int, windows: int, policy: str) -> dict[str, float]:
     """samples/s (LeRobot's batch / (``updt_s`` + ``data_s``)), ``updt_s`` and ``data_s`` averaged over the log windows
-    of a lerobot-train ``log`` after the first (start-up); ``windows + 1`` windows must have been logged."""
+    of a lerobot-train ``log`` after the first (start-up), and each of those windows' samples/s; ``windows + 1``
+    windows must have been logged."""
     logged = [(float(update), float(data)) for update, data in LOG_WINDOW.findall(log)]
     if len(logged) != windows + 1:
         raise RuntimeError(f"lerobot-train {policy} logged {len(logged)} windows, not {windows + 1}:\n{log[-2000:]}")
     steady = logged[1:]
     return {
+        "window_samples_per_s": [batch_size / (update + data) for update, data in steady],
         "samples_per_s": statistics.mean(batch_size / (update + data) for update, data in steady),
         "update_s": statistics.mean(update for update, _ in steady),
         "data_s": statistics.mean(data for _, data in steady),
@@ -160,7 +171,10 @@ def bench(root: Path, args: argparse.Namespace) -> list[dict]:
     for (policy, workers, threads, decoder), results in runs.items():
         row = {"policy": policy, "workers": workers, "threads": threads, "decoder": decoder, "rounds": len(results)}
         for key in results[0]:
-            row[key] = statistics.median(r[key] for r in results)
+            if isinstance(results[0][key], list):
+                row[f"{key}_runs"] = [r[key] for r in results]
+            else:
+                row[key] = statistics.median(r[key] for r in results)
         row["samples_per_s_runs"] = [r["samples_per_s"] for r in results]
         rows.append(row)
     return rows
@@ -180,13 +194,14 @@ def report(rows: list[dict], args: argparse.Namespace) -> None:
             f"  {row['policy']:9} {row['workers']:7d} {row['threads'] or 'default':>7} {row['decoder']:>7} "
             f"{row['samples_per_s']:9.1f} {row['update_s']:7.3f} {row['data_s']:7.3f} {row['peak_pss_mib']:8.0f}"
         )
-    if len(args.decoders) > 1:
-        print("\nSparse over stock video decoding (samples/s ratio):")
-        rates = {(r["policy"], r["workers"], r["threads"], r["decoder"]): r["samples_per_s"] for r in rows}
-        for policy, workers, threads, decoder in rates:
-            if decoder == "sparse":
-                ratio = rates[policy, workers, threads, "sparse"] / rates[policy, workers, threads, "stock"]
-                print(f"  {policy:9} workers={workers} threads={threads or 'default'}: {ratio:.2f}x")
+    rates = {(r["policy"], r["workers"], r["threads"], r["decoder"]): r["samples_per_s"] for r in rows}
+    for other in ("uncached", "stock"):
+        if "sparse" in args.decoders and other in args.decoders:
+            print(f"\nsparse (its frame cache on) over {other} video decoding (samples/s ratio):")
+            for policy, workers, threads, decoder in rates:
+                if decoder == "sparse":
+                    ratio = rates[policy, workers, threads, "sparse"] / rates[policy, workers, threads, other]
+                    print(f"  {policy:9} workers={workers} threads={threads or 'default'}: {ratio:.2f}x")
     best = {}
     for row in rows:
         if (
@@ -225,10 +240,17 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--workers", type=_int_list, default=[2], help="DataLoader worker counts, comma-separated")
     parser.add_argument("--threads", type=_int_list, default=[1, 2], help="torch threads; 0: torch's default")
-    parser.add_argument("--decoders", default="sparse", help="video decoding: sparse, stock or both (sparse,stock)")
+    parser.add_argument(
+        "--decoders",
+        default="sparse",
+        help="video decoding, comma-separated: sparse (frame cache on), uncached (sparse, frame cache off), stock",
+    )
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--windows", type=int, default=4, help="timed log windows per run, after the first")
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument(
+        "--dataset", type=Path, help="an EgoX LeRobotDataset's root to train on, instead of a generated one"
+    )
     parser.add_argument("--embodiments", default="xarm7,g1")
     parser.add_argument("--episodes", type=int, default=4, help="per embodiment")
     parser.add_argument("--frames", type=int, default=100, help="per episode")
@@ -245,8 +267,10 @@ def main(argv: list[str] | None = None) -> None:
 
     args.video_backend = PYAV_BACKEND if len(args.decoders) > 1 else default_video_backend()
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "data"
-        write_dataset(root, args)
+        root = args.dataset
+        if root is None:
+            root = Path(tmp) / "data"
+            write_dataset(root, args)
         rows = bench(root, args)
     report(rows, args)
     if args.json:

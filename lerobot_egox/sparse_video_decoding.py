@@ -22,7 +22,8 @@ decodes as a fresh one does.
 
 ``install()`` (called when ``lerobot_egox`` is imported) makes LeRobot's dataset reader
 (``lerobot.datasets.dataset_reader``, which ``LeRobotDataset[i]`` uses) call :func:`decode_video_frames_sparse`,
-which takes this path for the ``pyav`` backend and RGB videos, on the lerobot versions it was verified on
+which takes this path for the ``pyav`` backend and RGB videos (keeping their frames in this process's
+:mod:`~lerobot_egox.decoded_frame_cache`), on the lerobot versions it was verified on
 (``lerobot_versions.VERIFIED_LEROBOT_VERSIONS``), and hands every other call (torchcodec, depth videos) to LeRobot's
 ``decode_video_frames`` unchanged. Set ``LEROBOT_EGOX_STOCK_VIDEO_DECODER=1`` to keep LeRobot's. A DataLoader worker
 started with ``spawn`` gets it where it imports ``lerobot_egox``: with the column-view dataset reader
@@ -49,6 +50,7 @@ import torch
 from lerobot.datasets import dataset_reader
 from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames, decode_video_frames_pyav
 
+from lerobot_egox.decoded_frame_cache import frames_through_cache, video_file_identity
 from lerobot_egox.lerobot_versions import lerobot_version_is_verified
 
 logger = logging.getLogger(__name__)
@@ -124,8 +126,7 @@ os.register_at_fork(after_in_child=_forget_inherited_containers)
 def _video_container(video_path: str) -> Iterator[av.container.InputContainer]:
     """An open container of ``video_path``, reused while the file is unchanged (same inode, size and modification
     time); one that raised is closed."""
-    stat = os.stat(video_path)
-    key = (video_path, stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    key = video_file_identity(video_path)
     container = _open_containers.check_out(key)
     try:
         if container is None:
@@ -201,6 +202,10 @@ def decode_video_frames_pyav_sparse(
     return frames if return_uint8 else frames.type(torch.float32) / 255
 
 
+def _decode_uint8(video_path: str, timestamps: Sequence[float], tolerance_s: float) -> torch.Tensor:
+    return decode_video_frames_pyav_sparse(video_path, timestamps, tolerance_s, return_uint8=True)
+
+
 def decode_video_frames_sparse(
     video_path: Path | str,
     timestamps: list[float],
@@ -209,9 +214,11 @@ def decode_video_frames_sparse(
     return_uint8: bool = False,
     is_depth: bool = False,
 ) -> torch.Tensor:
-    """LeRobot's ``decode_video_frames``, with :func:`decode_video_frames_pyav_sparse` for pyav and RGB videos."""
+    """LeRobot's ``decode_video_frames``, with :func:`decode_video_frames_pyav_sparse` for pyav and RGB videos, whose
+    frames this process's :mod:`~lerobot_egox.decoded_frame_cache` keeps."""
     if backend == PYAV_BACKEND and not is_depth:
-        return decode_video_frames_pyav_sparse(video_path, timestamps, tolerance_s, return_uint8=return_uint8)
+        frames = frames_through_cache(str(video_path), timestamps, tolerance_s, _decode_uint8)
+        return frames if return_uint8 else frames.type(torch.float32) / 255
     return decode_video_frames(video_path, timestamps, tolerance_s, backend, return_uint8, is_depth)
 
 

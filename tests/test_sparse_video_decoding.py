@@ -161,11 +161,19 @@ def test_dataset_items_identical_to_lerobot_decoding(two_embodiment_dataset, sto
 def test_other_backends_and_depth_go_to_lerobot(monkeypatch):
     calls = []
     monkeypatch.setattr(sparse_video_decoding, "decode_video_frames", lambda *args: calls.append(args) or "lerobot")
-    monkeypatch.setattr(sparse_video_decoding, "decode_video_frames_pyav_sparse", lambda *a, **k: "sparse")
+    sparse_calls = []
+
+    def through_cache(path, timestamps, tolerance_s, decode):
+        sparse_calls.append(decode)
+        return torch.full((len(timestamps), 3, 2, 2), 51, dtype=torch.uint8)
+
+    monkeypatch.setattr(sparse_video_decoding, "frames_through_cache", through_cache)
     assert sparse_video_decoding.decode_video_frames_sparse("v.mp4", [0.0], 1e-4, "torchcodec") == "lerobot"
     assert sparse_video_decoding.decode_video_frames_sparse("v.mp4", [0.0], 1e-4, "pyav", is_depth=True) == "lerobot"
-    assert sparse_video_decoding.decode_video_frames_sparse("v.mp4", [0.0], 1e-4, "pyav") == "sparse"
     assert [call[3] for call in calls] == ["torchcodec", "pyav"]
+    frames = sparse_video_decoding.decode_video_frames_sparse("v.mp4", [0.0], 1e-4, "pyav")
+    assert frames.dtype == torch.float32 and torch.equal(frames, torch.full((1, 3, 2, 2), 0.2))
+    assert sparse_calls == [sparse_video_decoding._decode_uint8]
 
 
 @pytest.mark.parametrize(("lerobot_version", "installed"), [("0.6.1", True), ("0.7.0", False)])

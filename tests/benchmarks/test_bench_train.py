@@ -52,6 +52,7 @@ def test_throughput_is_lerobots_formula_over_the_windows_after_the_first():
     assert figures["samples_per_s"] == pytest.approx((BATCH / 0.2 + BATCH / 0.4) / 2)
     assert figures["update_s"] == pytest.approx(0.2)
     assert figures["data_s"] == pytest.approx(0.1)
+    assert figures["window_samples_per_s"] == pytest.approx([BATCH / 0.2, BATCH / 0.4])
 
 
 def test_a_log_with_a_window_missing_is_an_error_naming_the_policy():

@@ -1,0 +1,246 @@
+"""The decoded-frame cache returns exactly what decoding returns, decodes only what it lacks, and stays in budget."""
+
+from __future__ import annotations
+
+import multiprocessing
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.video import VideoEncoderConfig
+from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames_pyav, encode_video_frames
+from lerobot.policies.factory import make_policy_config
+from PIL import Image
+
+from lerobot_egox import decoded_frame_cache, sparse_video_decoding
+from lerobot_egox.decoded_frame_cache import DecodedFrameCache, frames_through_cache
+
+FPS = 15
+FRAMES = 30
+TOLERANCE_S = 1e-4  # LeRobot's default tolerance
+FRAME_BYTES = 3 * 8 * 8
+
+
+@pytest.fixture(autouse=True)
+def empty_cache():
+    """Every test starts with an empty process cache of the default budget and leaves one behind."""
+    cache = decoded_frame_cache.process_cache()
+    budget = cache.budget_bytes
+    cache.clear()
+    yield cache
+    cache.clear()
+    cache.budget_bytes = budget
+
+
+def _encode_video(path: Path, shade_step: int) -> Path:
+    """A 32x32 AV1 video (LeRobot's encoding, a keyframe every 2 frames) of ``FRAMES`` flat frames, frame ``i`` of
+    grey level ``shade_step * i``."""
+    folder = path.parent / f"{path.stem}_frames"
+    folder.mkdir()
+    for index in range(FRAMES):
+        image = np.full((32, 32, 3), shade_step * index, dtype=np.uint8)
+        Image.fromarray(image).save(folder / f"frame-{index:06d}.png")
+    encode_video_frames(folder, path, FPS, VideoEncoderConfig(vcodec="libsvtav1", g=2))
+    return path
+
+
+@pytest.fixture
+def video(tmp_path: Path) -> Path:
+    return _encode_video(tmp_path / "video.mp4", shade_step=7)
+
+
+class RecordingDecoder:
+    """The sparse decoder (uint8), recording the timestamps of every call."""
+
+    def __init__(self) -> None:
+        self.calls: list[list[float]] = []
+
+    def __call__(self, video_path: str, timestamps, tolerance_s: float) -> torch.Tensor:
+        self.calls.append(list(timestamps))
+        return sparse_video_decoding.decode_video_frames_pyav_sparse(
+            video_path, timestamps, tolerance_s, return_uint8=True
+        )
+
+
+def _frame(value: int) -> torch.Tensor:
+    return torch.full((3, 8, 8), value, dtype=torch.uint8)
+
+
+def _key(index: int) -> tuple:
+    return (("v.mp4", 1, 2, 3), index / FPS, TOLERANCE_S)
+
+
+def test_only_the_missing_timestamps_are_decoded_and_every_call_returns_lerobots_frames(video: Path):
+    decode = RecordingDecoder()
+    queries = [[0, 5, 10], [5, 10, 15], [10, 15, 20], [20, 20, 3], [3, 0, 29]]
+    for frames in queries:
+        timestamps = [index / FPS for index in frames]
+        expected = decode_video_frames_pyav(video, timestamps, TOLERANCE_S, return_uint8=True)
+        assert torch.equal(frames_through_cache(str(video), timestamps, TOLERANCE_S, decode), expected), frames
+    assert decode.calls == [[i / FPS for i in frames] for frames in ([0, 5, 10], [15], [20], [3], [29])]
+    counts = decoded_frame_cache.process_cache().counts()
+    assert (counts.hits, counts.misses, counts.frames) == (7, 7, 7)
+
+
+def test_a_returned_batch_is_the_callers_own(video: Path):
+    """Writing into a returned batch (a transform working in place) leaves the kept frames as they were."""
+    decode = RecordingDecoder()
+    timestamps = [2 / FPS, 4 / FPS]
+    first = frames_through_cache(str(video), timestamps, TOLERANCE_S, decode)
+    expected = first.clone()
+    first.zero_()
+    assert torch.equal(frames_through_cache(str(video), timestamps, TOLERANCE_S, decode), expected)
+    assert len(decode.calls) == 1
+
+
+def test_a_query_beyond_the_tolerance_raises_the_decoders_error_for_the_whole_call(video: Path):
+    decode = RecordingDecoder()
+    frames_through_cache(str(video), [3 / FPS], TOLERANCE_S, decode)
+    with pytest.raises(FrameTimestampError, match=r"queried timestamps: tensor\(\[0\.2000, 0\.2333\]\)"):
+        frames_through_cache(str(video), [3 / FPS, 3.5 / FPS], TOLERANCE_S, decode)
+    assert decode.calls[-1] == [3 / FPS, 3.5 / FPS]
+    assert decoded_frame_cache.process_cache().counts().frames == 1  # nothing kept from the failed call
+
+
+def test_another_tolerance_is_another_query(video: Path):
+    """A timestamp between frames gets a frame within half a second's tolerance but an error within LeRobot's."""
+    between = 3.5 / FPS
+    decode = RecordingDecoder()
+    expected = decode_video_frames_pyav(video, [between], 0.5, return_uint8=True)
+    assert torch.equal(frames_through_cache(str(video), [between], 0.5, decode), expected)
+    with pytest.raises(FrameTimestampError):
+        frames_through_cache(str(video), [between], TOLERANCE_S, decode)
+
+
+def test_a_rewritten_video_is_decoded_again(tmp_path: Path):
+    path = _encode_video(tmp_path / "video.mp4", shade_step=7)
+    timestamps = [5 / FPS]
+    before = frames_through_cache(str(path), timestamps, TOLERANCE_S, RecordingDecoder())
+    rewritten = _encode_video(tmp_path / "other.mp4", shade_step=3)
+    rewritten.replace(path)
+    after = frames_through_cache(str(path), timestamps, TOLERANCE_S, RecordingDecoder())
+    assert torch.equal(after, decode_video_frames_pyav(path, timestamps, TOLERANCE_S, return_uint8=True))
+    assert not torch.equal(after, before)
+
+
+def test_the_least_recently_used_frames_go_first_and_the_budget_holds():
+    cache = DecodedFrameCache(budget_bytes=3 * FRAME_BYTES)
+    for index in range(3):
+        cache.put(_key(index), _frame(index))
+    assert cache.get(_key(0)) is not None  # 1 is now the least recently used
+    cache.put(_key(3), _frame(3))
+    assert cache.get(_key(1)) is None
+    assert [int(cache.get(_key(i))[0, 0, 0]) for i in (0, 2, 3)] == [0, 2, 3]
+    assert cache.counts().bytes == 3 * FRAME_BYTES
+    cache.put(_key(9), torch.zeros((10, 8, 8), dtype=torch.uint8))  # larger than the budget: not kept
+    assert cache.get(_key(9)) is None and cache.counts().frames == 3
+    cache.put(_key(0), _frame(5))  # replacing a frame counts its bytes once
+    assert cache.counts().bytes == 3 * FRAME_BYTES and int(cache.get(_key(0))[0, 0, 0]) == 5
+
+
+def test_a_kept_frame_owns_its_memory():
+    """A frame kept from a row of a decoded batch does not keep the whole batch alive, nor change with it."""
+    batch = torch.stack([_frame(1), _frame(2)])
+    cache = DecodedFrameCache(budget_bytes=10 * FRAME_BYTES)
+    cache.put(_key(0), batch[1])
+    batch.zero_()
+    kept = cache.get(_key(0))
+    assert int(kept[0, 0, 0]) == 2 and kept.untyped_storage().nbytes() == FRAME_BYTES
+
+
+def test_only_uint8_frames_are_kept():
+    with pytest.raises(TypeError, match="uint8"):
+        DecodedFrameCache(budget_bytes=FRAME_BYTES).put(_key(0), torch.zeros((3, 8, 8)))
+
+
+def test_budget_zero_decodes_every_call(video: Path, empty_cache):
+    empty_cache.budget_bytes = 0
+    decode = RecordingDecoder()
+    for _ in range(2):
+        frames_through_cache(str(video), [1 / FPS], TOLERANCE_S, decode)
+    assert decode.calls == [[1 / FPS], [1 / FPS]]
+
+
+@pytest.mark.parametrize(("value", "budget"), [(None, 1024 * 1024 * 1024), ("0", 0), ("2.5", 2621440)])
+def test_budget_from_the_environment(monkeypatch, value, budget):
+    if value is None:
+        monkeypatch.delenv(decoded_frame_cache.BUDGET_ENV, raising=False)
+    else:
+        monkeypatch.setenv(decoded_frame_cache.BUDGET_ENV, value)
+    assert decoded_frame_cache.budget_bytes_from_env() == budget
+
+
+@pytest.mark.parametrize("value", ["lots", "-1", "nan"])
+def test_a_bad_budget_names_the_variable(monkeypatch, value):
+    monkeypatch.setenv(decoded_frame_cache.BUDGET_ENV, value)
+    with pytest.raises(ValueError, match=decoded_frame_cache.BUDGET_ENV):
+        decoded_frame_cache.budget_bytes_from_env()
+
+
+@pytest.mark.parametrize("policy_type", ["mxt_plus", "act"])
+def test_dataset_items_served_from_the_cache_are_lerobots(two_embodiment_dataset: Path, policy_type: str):
+    """Every item of a dataset read twice, the second time from the cache alone, equals LeRobot's own decoding."""
+    kwargs = {"pretrained_backbone_weights": None} if policy_type == "act" else {}
+    config = make_policy_config(policy_type, device="cpu", push_to_hub=False, **kwargs)
+    meta = LeRobotDatasetMetadata("local/xarm7_g1", root=two_embodiment_dataset)
+    dataset = LeRobotDataset(
+        "local/xarm7_g1",
+        root=two_embodiment_dataset,
+        delta_timestamps=resolve_delta_timestamps(config, meta),
+        video_backend="pyav",
+    )
+    key = "observation.images.main"
+    was_installed = sparse_video_decoding.is_installed()
+    sparse_video_decoding.uninstall()
+    try:
+        expected = [dataset[i][key] for i in range(len(dataset))]
+    finally:
+        if was_installed:
+            sparse_video_decoding.install()
+    assert sparse_video_decoding.is_installed()
+    cache = decoded_frame_cache.process_cache()
+    for _ in range(2):
+        for i in range(len(dataset)):
+            assert torch.equal(dataset[i][key], expected[i]), i
+    counts = cache.counts()
+    assert counts.frames == len(dataset)  # every frame decoded once, and once only
+    assert counts.misses == len(dataset)
+
+
+def _get_in_forked_child(results) -> None:
+    cache = decoded_frame_cache.process_cache()
+    results.put((cache.counts().frames, int(cache.get(_key(0))[0, 0, 0])))
+
+
+def test_a_forked_child_keeps_its_parents_frames_and_a_lock_it_can_take():
+    """Forked while another thread held the cache's lock, a DataLoader worker can still use its copy."""
+    cache = decoded_frame_cache.process_cache()
+    cache.put(_key(0), _frame(4))
+    held, release = threading.Event(), threading.Event()
+
+    def hold_the_lock():
+        with cache._lock:
+            held.set()
+            release.wait(timeout=60)
+
+    holder = threading.Thread(target=hold_the_lock)
+    holder.start()
+    held.wait(timeout=60)
+    try:
+        context = multiprocessing.get_context("fork")
+        results = context.Queue()
+        child = context.Process(target=_get_in_forked_child, args=(results,))
+        child.start()
+        child.join(timeout=60)
+        if child.is_alive():
+            child.kill()
+        assert child.exitcode == 0
+        assert results.get(timeout=10) == (1, 4)
+    finally:
+        release.set()
+        holder.join()
