@@ -9,6 +9,7 @@ dataset: real video costs more to decode than the generated dataset's flat shade
     .venv/bin/python benchmarks/bench_frame_cache.py --dataset DATASET_ROOT
     .venv/bin/python benchmarks/bench_frame_cache.py --dataset DATASET_ROOT --policy mxt --json out.json
     .venv/bin/python benchmarks/bench_frame_cache.py                     # a generated xarm7 + g1 dataset
+    .venv/bin/python benchmarks/bench_frame_cache.py --memory 4000       # resident memory of 4,000 kept frames
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+
+import torch
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -69,10 +72,36 @@ def bench(root: Path, args: argparse.Namespace) -> dict:
     return {
         "items": len(dataset),
         "cached_frames": counts.frames,
-        "cached_mib": counts.bytes / 2**20,
+        "cached_mib": counts.frame_bytes / 2**20,
+        "slab_mib": counts.slab_bytes / 2**20,
         "warm_up_s": warm_up_s,
         "ms_per_item": {setting: statistics.median(values) for setting, values in ms_per_item.items()},
         "ms_per_item_rounds": ms_per_item,
+    }
+
+
+def _resident_mib() -> float:
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith("VmRSS")) / 1024
+
+
+def bench_memory(frames: int) -> dict:
+    """Resident memory grown by keeping ``frames`` 96x96 RGB frames, each taken from a decoded batch and kept between
+    the float conversions of a dataset item, as a DataLoader worker keeps them."""
+    from lerobot_egox.decoded_frame_cache import DecodedFrameCache
+
+    cache = DecodedFrameCache(budget_bytes=2**40)
+    before = _resident_mib()
+    for index in range(frames):
+        batch = torch.zeros((3, 3, 96, 96), dtype=torch.uint8)
+        batch.float() / 255
+        cache.put((("video.mp4", 0, 0, 0), index / 15, 1e-4), batch[0])
+    counts = cache.counts()
+    return {
+        "frames": frames,
+        "frame_mib": counts.frame_bytes / 2**20,
+        "slab_mib": counts.slab_bytes / 2**20,
+        "resident_growth_mib": _resident_mib() - before,
     }
 
 
@@ -85,7 +114,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=4, help="generated dataset: episodes per embodiment")
     parser.add_argument("--frames", type=int, default=100, help="generated dataset: frames per episode")
     parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--memory", type=int, metavar="FRAMES", help="only: resident memory of keeping FRAMES frames")
     args = parser.parse_args(argv)
+    if args.memory:
+        memory = bench_memory(args.memory)
+        print(
+            f"kept {memory['frames']} frames of 96x96 RGB ({memory['frame_mib']:.0f} MiB, slabs "
+            f"{memory['slab_mib']:.0f} MiB): resident memory grew by {memory['resident_growth_mib']:.0f} MiB"
+        )
+        return
     with tempfile.TemporaryDirectory() as tmp:
         root = args.dataset
         if root is None:
@@ -110,7 +147,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  cache warm  {warm:6.2f} ms per item   ({off / warm:.2f}x)")
     print(f"load average (1, 5, 15 min) at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:
-        settings = {k: str(v) for k, v in vars(args).items() if k != "json"}
+        generated = ("episodes", "frames")
+        settings = {k: str(v) for k, v in vars(args).items() if k != "json" and not (args.dataset and k in generated)}
         args.json.write_text(json.dumps({"settings": settings, **results}, indent=2) + "\n")
 
 

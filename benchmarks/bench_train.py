@@ -11,9 +11,9 @@ sparse,uncached,stock`` also runs every setting with the sparse decoding that im
 its decoded-frame cache off (``LEROBOT_EGOX_FRAME_CACHE_MB=0``), and with LeRobot's own video decoding
 (``LEROBOT_EGOX_STOCK_VIDEO_DECODER=1``), all with LeRobot's pyav backend (``--dataset.video_backend=pyav``);
 otherwise LeRobot's default backend decodes, which the report names. The frame cache serves a frame from memory once
-a worker has decoded it: the generated dataset's default 800 frames are all decoded within the first windows, so its
-windows show the cache's steady state. ``--dataset`` trains on a dataset of your own instead (real video, larger
-than the generated one's flat shades, costs more to decode).
+a worker has decoded it: each worker has decoded most of the generated dataset's default 800 frames within the
+first few windows, so its windows show the cache nearly warm. ``--dataset`` trains on a dataset of your own
+instead (real video, larger than the generated one's flat shades, costs more to decode).
 
     .venv/bin/python benchmarks/bench_train.py                                  # 2 workers, 1 and 2 threads
     .venv/bin/python benchmarks/bench_train.py --workers 4 --threads 0          # LeRobot's defaults
@@ -86,7 +86,7 @@ def run_lerobot_train(
     from lerobot_egox.decoded_frame_cache import BUDGET_ENV
     from lerobot_egox.sparse_video_decoding import PYAV_BACKEND, STOCK_DECODER_ENV
 
-    if len(args.decoders) > 1:
+    if args.decoders != ["sparse"]:
         command.append(f"--dataset.video_backend={PYAV_BACKEND}")  # the decoders compared are pyav's
     env = dict(os.environ)
     env.pop(STOCK_DECODER_ENV, None)
@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> None:
         policy_args(policy)
     from lerobot_egox.sparse_video_decoding import PYAV_BACKEND
 
-    args.video_backend = PYAV_BACKEND if len(args.decoders) > 1 else default_video_backend()
+    args.video_backend = PYAV_BACKEND if args.decoders != ["sparse"] else default_video_backend()
     with tempfile.TemporaryDirectory() as tmp:
         root = args.dataset
         if root is None:
@@ -274,7 +274,8 @@ def main(argv: list[str] | None = None) -> None:
         rows = bench(root, args)
     report(rows, args)
     if args.json:
-        settings = {k: v for k, v in vars(args).items() if k != "json"}
+        generated = ("embodiments", "episodes", "frames", "image_size")
+        settings = {k: v for k, v in vars(args).items() if k != "json" and not (args.dataset and k in generated)}
         args.json.write_text(json.dumps({"settings": settings, "rows": rows}, indent=2, default=str) + "\n")
 
 

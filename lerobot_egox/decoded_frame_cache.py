@@ -6,20 +6,24 @@ DataLoader workers for the whole run (``--persistent_workers`` is true by defaul
 frames it decoded serves the later reads without decoding them again.
 
 :class:`DecodedFrameCache` holds uint8 frames (C, H, W; 27 KiB for a 96x96 RGB frame) under a byte budget per
-process, the least recently used pushed out first. A frame is found by its video file (path, inode, size and
-modification time: a rewritten file is a new one), its query timestamp and the tolerance: the frame that a query
-gets is the closest to its timestamp, which the sparse decoder finds however the other queries of the call fall, so
-a cached frame is the one a fresh decode would return. :func:`frames_through_cache` decodes only the queries it does
-not hold and returns exactly what the decoder returns for the whole call (the same error, naming every queried
-timestamp, where a query is beyond the tolerance).
+process, the least recently used pushed out first, in slabs of :data:`SLAB_BYTES` (large blocks, so that many small
+frames do not fragment the heap). A frame is found by its video file (path, inode, size and modification time: a
+rewritten file is a new one), its query timestamp and the tolerance. :func:`frames_through_cache` decodes only the
+queries it does not hold and returns what the decoder returns for the whole call (the same error, naming every
+queried timestamp, where a query is beyond the tolerance). That holds where each timestamp gets its frame whatever
+the other timestamps of a call, which the decoder reports (:class:`DecodedFrames`); a video where it does not (an
+open-GOP keyframe that a seek lands past) is decoded call by call and never cached.
 
-The budget is ``LEROBOT_EGOX_FRAME_CACHE_MB`` MiB per process (:data:`DEFAULT_BUDGET_MB` by default; ``0`` turns the
-cache off). Every DataLoader worker holds its own cache, so training with ``--num_workers=N`` holds up to N budgets.
+The budget is ``LEROBOT_EGOX_FRAME_CACHE_MB`` MiB per process, read when ``lerobot_egox`` is imported
+(:data:`DEFAULT_BUDGET_MB` by default; ``0`` turns the cache off). Every DataLoader worker holds its own cache, so
+training with ``--num_workers=N`` holds up to N budgets, each plus a partly filled slab per frame shape (more where
+frames of several shapes push each other out).
 """
 
 from __future__ import annotations
 
 import collections
+import math
 import os
 import threading
 from collections.abc import Callable, Sequence
@@ -35,12 +39,26 @@ BUDGET_ENV = "LEROBOT_EGOX_FRAME_CACHE_MB"
 # 7,000 of 224x224.
 DEFAULT_BUDGET_MB = 1024
 BYTES_PER_MB = 1024 * 1024
+# Frames are kept in slabs of this size (or one frame, if larger): a large block is mapped on its own instead of
+# being cut from the heap, where 27 KiB frames kept between short-lived decoding buffers grew the resident memory of a
+# process to several times the frames' bytes.
+SLAB_BYTES = 8 * BYTES_PER_MB
 
 FrameKey = tuple[tuple, float, float]
 """(video file identity, query timestamp in s, tolerance in s)."""
 
-Decoder = Callable[[str, Sequence[float], float], torch.Tensor]
-"""(video path, timestamps, tolerance_s) -> uint8 frames (len(timestamps), C, H, W)."""
+
+@dataclass(frozen=True)
+class DecodedFrames:
+    """A decoder's uint8 frames (N, C, H, W) and whether each is the frame of its own timestamp whatever the other
+    timestamps of the call (``per_query``); only such frames may be kept."""
+
+    frames: torch.Tensor
+    per_query: bool
+
+
+Decoder = Callable[[str, Sequence[float], float], DecodedFrames]
+"""(video path, timestamps, tolerance_s) -> the frames of those timestamps."""
 
 
 def budget_bytes_from_env() -> int:
@@ -51,20 +69,42 @@ def budget_bytes_from_env() -> int:
     try:
         megabytes = float(text)
     except ValueError:
-        raise ValueError(f"{BUDGET_ENV}={text!r} is not a number of MiB (0 turns the frame cache off)") from None
-    if not megabytes >= 0:
+        megabytes = math.nan
+    if not (math.isfinite(megabytes) and megabytes >= 0):
         raise ValueError(f"{BUDGET_ENV}={text!r} must be a number of MiB >= 0 (0 turns the frame cache off)")
     return int(megabytes * BYTES_PER_MB)
 
 
 @dataclass
 class CacheCounts:
-    """What a cache has served: frames found, frames decoded, and what it holds now."""
+    """What a cache has served and holds: frames found, frames looked up and not found, the frames kept, their bytes,
+    and the bytes of the slabs allocated for them."""
 
     hits: int
     misses: int
     frames: int
-    bytes: int
+    frame_bytes: int
+    slab_bytes: int
+
+
+class _Slabs:
+    """Slots for frames of one shape, in slabs allocated as needed; a freed slot is reused."""
+
+    def __init__(self, shape: torch.Size) -> None:
+        self.shape = shape
+        self.slots_per_slab = max(1, SLAB_BYTES // math.prod(shape))
+        self.slabs: list[torch.Tensor] = []
+        self.free: list[tuple[int, int]] = []
+
+    def take(self) -> tuple[int, int]:
+        if not self.free:
+            self.slabs.append(torch.empty((self.slots_per_slab, *self.shape), dtype=torch.uint8))
+            index = len(self.slabs) - 1
+            self.free = [(index, slot) for slot in reversed(range(self.slots_per_slab))]
+        return self.free.pop()
+
+    def nbytes(self) -> int:
+        return sum(slab.numel() for slab in self.slabs)
 
 
 class DecodedFrameCache:
@@ -74,57 +114,87 @@ class DecodedFrameCache:
     def __init__(self, budget_bytes: int) -> None:
         self.budget_bytes = budget_bytes
         self._lock = threading.Lock()
-        self._frames: collections.OrderedDict[FrameKey, torch.Tensor] = collections.OrderedDict()
-        self._bytes = 0
-        self._hits = 0
-        self._misses = 0
+        self.clear()
 
     def get(self, key: FrameKey) -> torch.Tensor | None:
-        """The frame kept for ``key``, or None (counted as a miss)."""
+        """A copy of the frame kept for ``key``, or None (counted as a miss)."""
         with self._lock:
-            frame = self._frames.get(key)
-            if frame is None:
+            place = self._places.get(key)
+            if place is None:
                 self._misses += 1
                 return None
-            self._frames.move_to_end(key)
+            self._places.move_to_end(key)
             self._hits += 1
-            return frame
+            shape, slab, slot = place
+            return self._slabs[shape].slabs[slab][slot].clone()
 
     def put(self, key: FrameKey, frame: torch.Tensor) -> None:
-        """Keep ``frame`` (uint8) for ``key``, pushing out the least recently used frames beyond the budget; a frame
-        larger than the whole budget is not kept."""
+        """Keep a copy of ``frame`` (uint8) for ``key``, pushing out the least recently used frames beyond the
+        budget; a frame larger than the whole budget is not kept."""
         if frame.dtype != torch.uint8:
             raise TypeError(f"the frame cache keeps uint8 frames, got {frame.dtype}")
         size = frame.numel()
         if size > self.budget_bytes:
             return
-        frame = frame.clone()  # not a view into the caller's batch, which would keep all of it alive
         with self._lock:
-            old = self._frames.pop(key, None)
-            if old is not None:
-                self._bytes -= old.numel()
-            self._frames[key] = frame
-            self._bytes += size
-            while self._bytes > self.budget_bytes:
-                self._bytes -= self._frames.popitem(last=False)[1].numel()
+            self._release(key)
+            while self._frame_bytes + size > self.budget_bytes:
+                self._release(next(iter(self._places)))
+            slabs = self._slabs.setdefault(frame.shape, _Slabs(frame.shape))
+            slab, slot = slabs.take()
+            slabs.slabs[slab][slot].copy_(frame)
+            self._places[key] = (frame.shape, slab, slot)
+            self._frame_bytes += size
+
+    def _release(self, key: FrameKey) -> None:
+        place = self._places.pop(key, None)
+        if place is not None:
+            shape, slab, slot = place
+            self._slabs[shape].free.append((slab, slot))
+            self._frame_bytes -= math.prod(shape)
+
+    def exclude(self, video: tuple) -> None:
+        """Forget the frames of ``video`` (a file identity) and keep none of it from now on."""
+        with self._lock:
+            self._excluded.add(video)
+            for key in [key for key in self._places if key[0] == video]:
+                self._release(key)
+
+    def is_excluded(self, video: tuple) -> bool:
+        with self._lock:
+            return video in self._excluded
 
     def counts(self) -> CacheCounts:
         with self._lock:
-            return CacheCounts(self._hits, self._misses, len(self._frames), self._bytes)
+            slab_bytes = sum(slabs.nbytes() for slabs in self._slabs.values())
+            return CacheCounts(self._hits, self._misses, len(self._places), self._frame_bytes, slab_bytes)
 
     def clear(self) -> None:
-        """Forget every frame and the counts."""
+        """Forget every frame, excluded video and count, and free the slabs."""
         with self._lock:
-            self._frames.clear()
-            self._bytes = self._hits = self._misses = 0
+            self._places: collections.OrderedDict[FrameKey, tuple[torch.Size, int, int]] = collections.OrderedDict()
+            self._slabs: dict[torch.Size, _Slabs] = {}
+            self._excluded: set[tuple] = set()
+            self._frame_bytes = self._hits = self._misses = 0
+
+    def lock_for_fork(self) -> None:
+        self._lock.acquire()
+
+    def unlock_after_fork(self) -> None:
+        self._lock.release()
 
     def reset_lock(self) -> None:
-        """A fresh lock, for a forked child (the parent's may have been held by a thread the child does not have)."""
+        """A fresh lock, for a forked child (whose copy of the lock was held by the forking thread)."""
         self._lock = threading.Lock()
 
 
 _cache = DecodedFrameCache(budget_bytes_from_env())
-os.register_at_fork(after_in_child=lambda: _cache.reset_lock())
+# A fork waits for the lock, so that no other thread is half way through changing the cache in the child's copy.
+os.register_at_fork(
+    before=lambda: _cache.lock_for_fork(),
+    after_in_parent=lambda: _cache.unlock_after_fork(),
+    after_in_child=lambda: _cache.reset_lock(),
+)
 
 
 def process_cache() -> DecodedFrameCache:
@@ -142,13 +212,13 @@ def video_file_identity(video_path: str) -> tuple:
 def frames_through_cache(
     video_path: str, timestamps: Sequence[float], tolerance_s: float, decode: Decoder
 ) -> torch.Tensor:
-    """``decode(video_path, timestamps, tolerance_s)``, decoding only the timestamps this process's cache does not
-    hold (which it then keeps); uint8 (len(timestamps), C, H, W). ``decode`` must return, for each timestamp, the
-    same frame whatever other timestamps it is called with."""
+    """``decode(video_path, timestamps, tolerance_s).frames``, decoding only the timestamps this process's cache
+    does not hold (which it then keeps); uint8 (len(timestamps), C, H, W)."""
     cache = _cache
-    if cache.budget_bytes == 0:
-        return decode(video_path, timestamps, tolerance_s)
-    identity = video_file_identity(video_path)
+    timestamps = [float(ts) for ts in timestamps]
+    identity = video_file_identity(video_path) if cache.budget_bytes > 0 else None
+    if identity is None or cache.is_excluded(identity):
+        return decode(video_path, timestamps, tolerance_s).frames
     found = {ts: cache.get((identity, ts, tolerance_s)) for ts in dict.fromkeys(timestamps)}
     missing = [ts for ts, frame in found.items() if frame is None]
     if missing:
@@ -156,8 +226,11 @@ def frames_through_cache(
             decoded = decode(video_path, missing, tolerance_s)
         except FrameTimestampError:
             # Raise the decoder's own error for the whole call, which names every queried timestamp.
-            return decode(video_path, timestamps, tolerance_s)
-        for ts, frame in zip(missing, decoded, strict=True):
+            return decode(video_path, timestamps, tolerance_s).frames
+        if not decoded.per_query:
+            cache.exclude(identity)
+            return decode(video_path, timestamps, tolerance_s).frames
+        for ts, frame in zip(missing, decoded.frames, strict=True):
             cache.put((identity, ts, tolerance_s), frame)
             found[ts] = frame
     return torch.stack([found[ts] for ts in timestamps])

@@ -50,7 +50,7 @@ import torch
 from lerobot.datasets import dataset_reader
 from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames, decode_video_frames_pyav
 
-from lerobot_egox.decoded_frame_cache import frames_through_cache, video_file_identity
+from lerobot_egox.decoded_frame_cache import DecodedFrames, frames_through_cache, video_file_identity
 from lerobot_egox.lerobot_versions import lerobot_version_is_verified
 
 logger = logging.getLogger(__name__)
@@ -69,6 +69,10 @@ DECODER_THREADS = 1
 # decoding three 96x96 frames (1.0 to 1.3 ms per item on 2 cores). A LeRobot v3 dataset keeps many episodes in one
 # file per camera, so a few cover most items.
 OPEN_CONTAINERS = 8
+# Codecs whose keyframes start closed groups of pictures as LeRobot's encoder writes them, so that a seek to the
+# keyframe before a timestamp decodes every frame from there: each timestamp then gets the same frame whatever the
+# other timestamps of a call. x265 (HEVC) writes open GOPs, whose leading frames a decoder drops after a seek.
+CLOSED_GOP_CODECS = frozenset({"av1", "h264"})
 
 
 class _OpenContainers:
@@ -145,11 +149,18 @@ def decode_video_frames_pyav_sparse(
 ) -> torch.Tensor:
     """The frames of an RGB video closest to ``timestamps``, as ``decode_video_frames_pyav`` returns them
     ((len(timestamps), C, H, W); uint8, or float32 in [0, 1]), decoding only what they need."""
-    video_path = str(video_path)
+    return _as_returned(decode_frames_uint8(str(video_path), timestamps, tolerance_s).frames, return_uint8)
+
+
+def decode_frames_uint8(video_path: str, timestamps: Sequence[float], tolerance_s: float) -> DecodedFrames:
+    """:func:`decode_video_frames_pyav_sparse`'s uint8 frames, and whether each is the frame of its own timestamp
+    whatever the other timestamps of the call (see :class:`DecodedFrames`)."""
     loaded_ts: list[float] = []
     loaded_frames: list[av.VideoFrame] = []
     with _video_container(video_path) as container:
         stream = container.streams.video[0]
+        per_query = stream.codec_context.codec.canonical_name in CLOSED_GOP_CODECS
+        first_frame_ts = float((stream.start_time or 0) * stream.time_base)
         decoded = None  # the frames of the current run, from its seek on
         landed_ts = run_end_ts = 0.0  # where the current run's seek landed, and its last decoded frame
         for query in sorted(set(timestamps)):
@@ -167,9 +178,12 @@ def decode_video_frames_pyav_sparse(
                     if current_ts >= query and not first_run:
                         # A seek landed past its target (an open-GOP keyframe, whose leading frames the decoder
                         # drops after a seek), so the frame before ``query`` is missing: decode as LeRobot does.
-                        return decode_video_frames_pyav(
-                            video_path, list(timestamps), tolerance_s, return_uint8=return_uint8
-                        )
+                        frames = decode_video_frames_pyav(video_path, list(timestamps), tolerance_s, return_uint8=True)
+                        return DecodedFrames(frames, per_query=False)
+                    if current_ts > max(query, first_frame_ts):
+                        # The first seek landed past its target, as LeRobot's own seek does: the frames then
+                        # depend on the call's first timestamp.
+                        per_query = False
                     landed_ts = current_ts
                 run_end_ts = current_ts
                 if not loaded_ts or current_ts > loaded_ts[-1]:
@@ -198,12 +212,12 @@ def decode_video_frames_pyav_sparse(
         if index not in converted:
             rgb = loaded_frames[index].to_ndarray(format="rgb24")
             converted[index] = torch.from_numpy(rgb).permute(2, 0, 1).contiguous()
-    frames = torch.stack([converted[index] for index in closest.tolist()])
+    return DecodedFrames(torch.stack([converted[index] for index in closest.tolist()]), per_query)
+
+
+def _as_returned(frames: torch.Tensor, return_uint8: bool) -> torch.Tensor:
+    """uint8 frames as LeRobot's decoders return them: uint8, or float32 in [0, 1]."""
     return frames if return_uint8 else frames.type(torch.float32) / 255
-
-
-def _decode_uint8(video_path: str, timestamps: Sequence[float], tolerance_s: float) -> torch.Tensor:
-    return decode_video_frames_pyav_sparse(video_path, timestamps, tolerance_s, return_uint8=True)
 
 
 def decode_video_frames_sparse(
@@ -217,8 +231,8 @@ def decode_video_frames_sparse(
     """LeRobot's ``decode_video_frames``, with :func:`decode_video_frames_pyav_sparse` for pyav and RGB videos, whose
     frames this process's :mod:`~lerobot_egox.decoded_frame_cache` keeps."""
     if backend == PYAV_BACKEND and not is_depth:
-        frames = frames_through_cache(str(video_path), timestamps, tolerance_s, _decode_uint8)
-        return frames if return_uint8 else frames.type(torch.float32) / 255
+        frames = frames_through_cache(str(video_path), timestamps, tolerance_s, decode_frames_uint8)
+        return _as_returned(frames, return_uint8)
     return decode_video_frames(video_path, timestamps, tolerance_s, backend, return_uint8, is_depth)
 
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import multiprocessing
+import random
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +21,13 @@ from lerobot.policies.factory import make_policy_config
 from PIL import Image
 
 from lerobot_egox import decoded_frame_cache, sparse_video_decoding
-from lerobot_egox.decoded_frame_cache import DecodedFrameCache, frames_through_cache
+from lerobot_egox.decoded_frame_cache import DecodedFrameCache, DecodedFrames, frames_through_cache
 
 FPS = 15
 FRAMES = 30
 TOLERANCE_S = 1e-4  # LeRobot's default tolerance
 FRAME_BYTES = 3 * 8 * 8
+LOCK_HELD_S = 1.0
 
 
 @pytest.fixture(autouse=True)
@@ -37,15 +41,15 @@ def empty_cache():
     cache.budget_bytes = budget
 
 
-def _encode_video(path: Path, shade_step: int) -> Path:
-    """A 32x32 AV1 video (LeRobot's encoding, a keyframe every 2 frames) of ``FRAMES`` flat frames, frame ``i`` of
-    grey level ``shade_step * i``."""
+def _encode_video(path: Path, shade_step: int, vcodec: str = "libsvtav1", gop: int = 2) -> Path:
+    """A 32x32 video (by default LeRobot's encoding: AV1, a keyframe every 2 frames) of ``FRAMES`` flat frames,
+    frame ``i`` of grey level ``shade_step * i``."""
     folder = path.parent / f"{path.stem}_frames"
     folder.mkdir()
     for index in range(FRAMES):
         image = np.full((32, 32, 3), shade_step * index, dtype=np.uint8)
         Image.fromarray(image).save(folder / f"frame-{index:06d}.png")
-    encode_video_frames(folder, path, FPS, VideoEncoderConfig(vcodec="libsvtav1", g=2))
+    encode_video_frames(folder, path, FPS, VideoEncoderConfig(vcodec=vcodec, g=gop))
     return path
 
 
@@ -60,11 +64,9 @@ class RecordingDecoder:
     def __init__(self) -> None:
         self.calls: list[list[float]] = []
 
-    def __call__(self, video_path: str, timestamps, tolerance_s: float) -> torch.Tensor:
+    def __call__(self, video_path: str, timestamps, tolerance_s: float) -> DecodedFrames:
         self.calls.append(list(timestamps))
-        return sparse_video_decoding.decode_video_frames_pyav_sparse(
-            video_path, timestamps, tolerance_s, return_uint8=True
-        )
+        return sparse_video_decoding.decode_frames_uint8(video_path, timestamps, tolerance_s)
 
 
 def _frame(value: int) -> torch.Tensor:
@@ -128,6 +130,62 @@ def test_a_rewritten_video_is_decoded_again(tmp_path: Path):
     assert not torch.equal(after, before)
 
 
+def test_a_video_rewritten_in_place_is_decoded_again(tmp_path: Path):
+    """The same file (same inode) with new contents of another size is a new video."""
+    path = _encode_video(tmp_path / "video.mp4", shade_step=7)
+    timestamps = [5 / FPS]
+    before = frames_through_cache(str(path), timestamps, TOLERANCE_S, RecordingDecoder())
+    other = _encode_video(tmp_path / "other.mp4", shade_step=3, gop=5)
+    inode = path.stat().st_ino
+    with open(path, "r+b") as file:
+        file.truncate(0)
+        file.write(other.read_bytes())
+    assert path.stat().st_ino == inode and path.stat().st_size != before.numel()
+    after = frames_through_cache(str(path), timestamps, TOLERANCE_S, RecordingDecoder())
+    assert torch.equal(after, decode_video_frames_pyav(path, timestamps, TOLERANCE_S, return_uint8=True))
+    assert not torch.equal(after, before)
+
+
+def _outcome(decode, *args, **kwargs):
+    """What ``decode`` returns, or the type of the error it raises."""
+    try:
+        return decode(*args, **kwargs)
+    except FrameTimestampError as error:
+        return type(error)
+
+
+@pytest.mark.parametrize("tolerance_s", [TOLERANCE_S, 0.5])
+@pytest.mark.parametrize("hevc_listed", [False, True], ids=["by_codec", "by_seek"])
+def test_an_open_gop_video_is_never_served_from_the_cache(monkeypatch, tmp_path: Path, tolerance_s, hevc_listed):
+    """x265's open GOPs: a seek that lands past a keyframe's leading frames makes a call's frames depend on its first
+    timestamp (LeRobot's decoder then returns another frame, or raises), so a frame kept from one call would be
+    wrong for another. Every call gets exactly LeRobot's outcome, and the video is excluded from the cache: HEVC is
+    not among the closed-GOP codecs, and were it listed, the first seek that lands past its timestamp excludes it."""
+    if hevc_listed:
+        monkeypatch.setattr(sparse_video_decoding, "CLOSED_GOP_CODECS", frozenset({"av1", "h264", "hevc"}))
+    path = _encode_video(tmp_path / "video.mp4", shade_step=7, vcodec="hevc", gop=10)
+    calls = [[24 / FPS], [0.0, 24 / FPS], [25 / FPS], [0.0, 25 / FPS], [24 / FPS, 28 / FPS], [3 / FPS, 24 / FPS]]
+    calls += [[index / FPS] for index in range(FRAMES)] + [[0.0, index / FPS] for index in range(FRAMES)]
+    for timestamps in calls:
+        expected = _outcome(decode_video_frames_pyav, path, timestamps, tolerance_s, return_uint8=True)
+        actual = _outcome(frames_through_cache, str(path), timestamps, tolerance_s, RecordingDecoder())
+        if isinstance(expected, type):
+            assert actual is expected, timestamps
+        else:
+            assert isinstance(actual, torch.Tensor) and torch.equal(actual, expected), timestamps
+    if not hevc_listed:
+        cache = decoded_frame_cache.process_cache()
+        assert cache.is_excluded(decoded_frame_cache.video_file_identity(str(path)))
+        assert cache.counts().frames == 0
+
+
+def test_a_closed_gop_video_is_kept(video: Path):
+    frames_through_cache(str(video), [24 / FPS], TOLERANCE_S, RecordingDecoder())
+    cache = decoded_frame_cache.process_cache()
+    assert not cache.is_excluded(decoded_frame_cache.video_file_identity(str(video)))
+    assert cache.counts().frames == 1
+
+
 def test_the_least_recently_used_frames_go_first_and_the_budget_holds():
     cache = DecodedFrameCache(budget_bytes=3 * FRAME_BYTES)
     for index in range(3):
@@ -136,11 +194,11 @@ def test_the_least_recently_used_frames_go_first_and_the_budget_holds():
     cache.put(_key(3), _frame(3))
     assert cache.get(_key(1)) is None
     assert [int(cache.get(_key(i))[0, 0, 0]) for i in (0, 2, 3)] == [0, 2, 3]
-    assert cache.counts().bytes == 3 * FRAME_BYTES
+    assert cache.counts().frame_bytes == 3 * FRAME_BYTES
     cache.put(_key(9), torch.zeros((10, 8, 8), dtype=torch.uint8))  # larger than the budget: not kept
     assert cache.get(_key(9)) is None and cache.counts().frames == 3
     cache.put(_key(0), _frame(5))  # replacing a frame counts its bytes once
-    assert cache.counts().bytes == 3 * FRAME_BYTES and int(cache.get(_key(0))[0, 0, 0]) == 5
+    assert cache.counts().frame_bytes == 3 * FRAME_BYTES and int(cache.get(_key(0))[0, 0, 0]) == 5
 
 
 def test_a_kept_frame_owns_its_memory():
@@ -214,33 +272,80 @@ def test_dataset_items_served_from_the_cache_are_lerobots(two_embodiment_dataset
 
 def _get_in_forked_child(results) -> None:
     cache = decoded_frame_cache.process_cache()
-    results.put((cache.counts().frames, int(cache.get(_key(0))[0, 0, 0])))
+    grandchild = multiprocessing.get_context("fork").Process(target=cache.get, args=(_key(0),))
+    grandchild.start()  # the fork hooks work in a forked child too
+    grandchild.join(timeout=30)
+    results.put((cache.counts().frames, int(cache.get(_key(0))[0, 0, 0]), grandchild.exitcode))
 
 
-def test_a_forked_child_keeps_its_parents_frames_and_a_lock_it_can_take():
-    """Forked while another thread held the cache's lock, a DataLoader worker can still use its copy."""
+def test_a_fork_waits_for_the_lock_and_the_child_keeps_its_parents_frames():
+    """Forked while another thread holds the cache's lock, a DataLoader worker still gets a cache it can use: the
+    fork waits for the lock (without that, the child's copy of the lock stays held and its first lookup hangs)."""
     cache = decoded_frame_cache.process_cache()
     cache.put(_key(0), _frame(4))
-    held, release = threading.Event(), threading.Event()
+    held = threading.Event()
 
     def hold_the_lock():
         with cache._lock:
             held.set()
-            release.wait(timeout=60)
+            time.sleep(LOCK_HELD_S)
 
     holder = threading.Thread(target=hold_the_lock)
     holder.start()
     held.wait(timeout=60)
-    try:
-        context = multiprocessing.get_context("fork")
-        results = context.Queue()
-        child = context.Process(target=_get_in_forked_child, args=(results,))
-        child.start()
-        child.join(timeout=60)
-        if child.is_alive():
-            child.kill()
-        assert child.exitcode == 0
-        assert results.get(timeout=10) == (1, 4)
-    finally:
-        release.set()
-        holder.join()
+    held_at = time.monotonic()
+    context = multiprocessing.get_context("fork")
+    results = context.Queue()
+    child = context.Process(target=_get_in_forked_child, args=(results,))
+    child.start()
+    assert time.monotonic() - held_at >= LOCK_HELD_S * 0.9  # the fork waited for the holder
+    holder.join()
+    child.join(timeout=60)
+    if child.is_alive():
+        child.kill()
+    assert child.exitcode == 0
+    assert results.get(timeout=10) == (1, 4, 0)
+
+
+def test_threads_putting_and_getting_at_once_keep_the_counts_and_the_frames_right():
+    budget_frames = 50
+    cache = DecodedFrameCache(budget_bytes=budget_frames * FRAME_BYTES)
+    errors = []
+
+    def work(seed: int) -> None:
+        rng = random.Random(seed)
+        for _ in range(3000):
+            index = rng.randrange(200)
+            if rng.random() < 0.5:
+                cache.put(_key(index), _frame(index))
+            else:
+                frame = cache.get(_key(index))
+                if frame is not None and int(frame[0, 0, 0]) != index:
+                    errors.append((index, int(frame[0, 0, 0])))
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=8) as pool:
+        list(pool.map(work, range(8)))
+    counts = cache.counts()
+    assert errors == []
+    assert counts.frames == len(cache._places) <= budget_frames
+    assert counts.frame_bytes == counts.frames * FRAME_BYTES
+    slots = [place[1:] for place in cache._places.values()]
+    assert len(slots) == len(set(slots))  # no two frames in one slot
+
+
+def test_the_slabs_stay_within_the_budget_and_one_slab():
+    """Pushing out frames frees their slots for the next ones: however many frames go through, the slabs hold at
+    most the budget's frames and one slab more."""
+    frame_shape = (3, 96, 96)
+    frame_bytes = 3 * 96 * 96
+    budget = 1000 * frame_bytes
+    cache = DecodedFrameCache(budget_bytes=budget)
+    for index in range(5000):
+        cache.put(
+            (("v.mp4", 1, 2, 3), index / FPS, TOLERANCE_S), torch.full(frame_shape, index % 251, dtype=torch.uint8)
+        )
+    counts = cache.counts()
+    assert counts.frames == 1000 and counts.frame_bytes == budget
+    assert budget <= counts.slab_bytes <= budget + decoded_frame_cache.SLAB_BYTES
+    newest = cache.get((("v.mp4", 1, 2, 3), 4999 / FPS, TOLERANCE_S))
+    assert int(newest[0, 0, 0]) == 4999 % 251

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import pickle
 import random
 import subprocess
@@ -21,7 +22,7 @@ from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frame
 from lerobot.policies.factory import make_policy_config
 from PIL import Image
 
-from lerobot_egox import fast_delta_query, lerobot_versions, sparse_video_decoding
+from lerobot_egox import decoded_frame_cache, fast_delta_query, lerobot_versions, sparse_video_decoding
 from lerobot_egox.sparse_video_decoding import decode_video_frames_pyav_sparse
 
 FPS = 15
@@ -173,7 +174,7 @@ def test_other_backends_and_depth_go_to_lerobot(monkeypatch):
     assert [call[3] for call in calls] == ["torchcodec", "pyav"]
     frames = sparse_video_decoding.decode_video_frames_sparse("v.mp4", [0.0], 1e-4, "pyav")
     assert frames.dtype == torch.float32 and torch.equal(frames, torch.full((1, 3, 2, 2), 0.2))
-    assert sparse_calls == [sparse_video_decoding._decode_uint8]
+    assert sparse_calls == [sparse_video_decoding.decode_frames_uint8]
 
 
 @pytest.mark.parametrize(("lerobot_version", "installed"), [("0.6.1", True), ("0.7.0", False)])
@@ -416,3 +417,23 @@ def test_threads_decoding_one_video_at_once_each_get_lerobots_frames(tmp_path):
         decoded = list(pool.map(lambda q: decode_video_frames_pyav_sparse(path, q, TOLERANCE_S, True), queries * 4))
     assert all(torch.equal(frames, expected[i % len(queries)]) for i, frames in enumerate(decoded))
     assert len(sparse_video_decoding._open_containers.opened_keys()) == 1  # the copies checked in together: one kept
+
+
+@pytest.mark.parametrize("tolerance_s", [TOLERANCE_S, 0.5])
+def test_frames_kept_by_the_cache_are_lerobots_whatever_the_call_order(video: Path, monkeypatch, tolerance_s):
+    """Calls whose frames depend on their first timestamp where a seek lands past an open-GOP keyframe (frames 24 and
+    25 of the HEVC video), in both orders, each through a fresh cache: every call gets LeRobot's own outcome, also
+    with HEVC listed among the closed-GOP codecs (the seeks that land past then exclude the video)."""
+    monkeypatch.setattr(sparse_video_decoding, "CLOSED_GOP_CODECS", frozenset({"av1", "h264", "hevc"}))
+    sparse_through_cache = functools.partial(sparse_video_decoding.decode_video_frames_sparse, backend="pyav")
+    cache = decoded_frame_cache.process_cache()
+    for sequence in ([[0.0, 24 / FPS], [24 / FPS]], [[24 / FPS], [0.0, 24 / FPS]], [[25 / FPS], [0.0, 25 / FPS]]):
+        cache.clear()
+        for timestamps in sequence:
+            expected = _outcome(decode_video_frames_pyav, video, timestamps, tolerance_s, True)
+            actual = _outcome(sparse_through_cache, video, timestamps, tolerance_s, True)
+            if isinstance(expected, type):
+                assert actual is expected, (sequence, timestamps)
+            else:
+                assert torch.equal(actual, expected), (sequence, timestamps)
+    cache.clear()

@@ -32,3 +32,10 @@ def test_a_small_run_times_both_settings_and_leaves_the_budget_as_it_was(
     assert cache.budget_bytes == budget
     assert "cache warm" in capsys.readouterr().out
     cache.clear()
+
+
+def test_the_memory_run_keeps_every_frame_in_slabs():
+    memory = bench_frame_cache.bench_memory(100)
+    assert memory["frames"] == 100
+    assert memory["frame_mib"] == 100 * 3 * 96 * 96 / 2**20
+    assert memory["frame_mib"] <= memory["slab_mib"] <= memory["frame_mib"] + 8
