@@ -122,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
             f"kept {memory['frames']} frames of 96x96 RGB ({memory['frame_mib']:.0f} MiB, slabs "
             f"{memory['slab_mib']:.0f} MiB): resident memory grew by {memory['resident_growth_mib']:.0f} MiB"
         )
+        if args.json:
+            args.json.write_text(json.dumps(memory, indent=2) + "\n")
         return
     with tempfile.TemporaryDirectory() as tmp:
         root = args.dataset

@@ -16,8 +16,8 @@ open-GOP keyframe that a seek lands past) is decoded call by call and never cach
 
 The budget is ``LEROBOT_EGOX_FRAME_CACHE_MB`` MiB per process, read when ``lerobot_egox`` is imported
 (:data:`DEFAULT_BUDGET_MB` by default; ``0`` turns the cache off). Every DataLoader worker holds its own cache, so
-training with ``--num_workers=N`` holds up to N budgets, each plus a partly filled slab per frame shape (more where
-frames of several shapes push each other out).
+training with ``--num_workers=N`` holds up to N budgets, each plus a partly filled slab per frame shape kept; where
+frames of several shapes push each other out, a shape's slabs stay until its last frame goes.
 """
 
 from __future__ import annotations
@@ -134,9 +134,11 @@ class DecodedFrameCache:
         if frame.dtype != torch.uint8:
             raise TypeError(f"the frame cache keeps uint8 frames, got {frame.dtype}")
         size = frame.numel()
-        if size > self.budget_bytes:
+        if size == 0 or size > self.budget_bytes:
             return
         with self._lock:
+            if key[0] in self._excluded:
+                return
             self._release(key)
             while self._frame_bytes + size > self.budget_bytes:
                 self._release(next(iter(self._places)))
@@ -150,8 +152,11 @@ class DecodedFrameCache:
         place = self._places.pop(key, None)
         if place is not None:
             shape, slab, slot = place
-            self._slabs[shape].free.append((slab, slot))
+            slabs = self._slabs[shape]
+            slabs.free.append((slab, slot))
             self._frame_bytes -= math.prod(shape)
+            if len(slabs.free) == len(slabs.slabs) * slabs.slots_per_slab:
+                del self._slabs[shape]  # no frame of this shape left: its slabs go
 
     def exclude(self, video: tuple) -> None:
         """Forget the frames of ``video`` (a file identity) and keep none of it from now on."""

@@ -71,7 +71,9 @@ DECODER_THREADS = 1
 OPEN_CONTAINERS = 8
 # Codecs whose keyframes start closed groups of pictures as LeRobot's encoder writes them, so that a seek to the
 # keyframe before a timestamp decodes every frame from there: each timestamp then gets the same frame whatever the
-# other timestamps of a call. x265 (HEVC) writes open GOPs, whose leading frames a decoder drops after a seek.
+# other timestamps of a call. x265 (HEVC) writes open GOPs, whose leading frames a decoder drops after a seek. A
+# file of these codecs written with open GOPs elsewhere (x264 --open-gop) is excluded once a seek lands past its
+# timestamp; a frame kept before that, served as the first timestamp of a later call, is not checked again.
 CLOSED_GOP_CODECS = frozenset({"av1", "h264"})
 
 

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import concurrent.futures
+import math
 import multiprocessing
 import random
+import sys
 import threading
 import time
 from pathlib import Path
@@ -323,12 +325,20 @@ def test_threads_putting_and_getting_at_once_keep_the_counts_and_the_frames_righ
                 if frame is not None and int(frame[0, 0, 0]) != index:
                     errors.append((index, int(frame[0, 0, 0])))
 
-    with concurrent.futures.ThreadPoolExecutor(max_workers=8) as pool:
-        list(pool.map(work, range(8)))
+    switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # threads switch between almost every bytecode, as they would on many cores
+    try:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=8) as pool:
+            list(pool.map(work, range(8)))
+    finally:
+        sys.setswitchinterval(switch_interval)
     counts = cache.counts()
     assert errors == []
-    assert counts.frames == len(cache._places) <= budget_frames
+    assert counts.frames <= budget_frames
     assert counts.frame_bytes == counts.frames * FRAME_BYTES
+    assert sum(len(slabs.free) for slabs in cache._slabs.values()) + counts.frames == sum(
+        len(slabs.slabs) * slabs.slots_per_slab for slabs in cache._slabs.values()
+    )
     slots = [place[1:] for place in cache._places.values()]
     assert len(slots) == len(set(slots))  # no two frames in one slot
 
@@ -349,3 +359,32 @@ def test_the_slabs_stay_within_the_budget_and_one_slab():
     assert budget <= counts.slab_bytes <= budget + decoded_frame_cache.SLAB_BYTES
     newest = cache.get((("v.mp4", 1, 2, 3), 4999 / FPS, TOLERANCE_S))
     assert int(newest[0, 0, 0]) == 4999 % 251
+
+
+def test_a_shape_whose_frames_are_all_pushed_out_frees_its_slabs():
+    """Two cameras of different sizes taking turns in a small budget: the slabs never outgrow the budget by more
+    than one slab per shape."""
+    small, large = (3, 32, 32), (3, 96, 96)
+    budget = decoded_frame_cache.SLAB_BYTES
+    cache = DecodedFrameCache(budget_bytes=budget)
+    for turn in range(4):
+        shape = small if turn % 2 else large
+        for index in range(budget // math.prod(shape) + 10):  # fills the budget with this shape alone
+            key = (("v.mp4", 1, 2, 3), turn * 100_000 + index / FPS, TOLERANCE_S)
+            cache.put(key, torch.full(shape, turn, dtype=torch.uint8))
+        assert set(cache._slabs) == {torch.Size(shape)}
+        assert cache.counts().slab_bytes <= budget + decoded_frame_cache.SLAB_BYTES
+
+
+def test_an_empty_frame_is_not_kept():
+    cache = DecodedFrameCache(budget_bytes=FRAME_BYTES)
+    cache.put(_key(0), torch.zeros((3, 0, 8), dtype=torch.uint8))
+    assert cache.get(_key(0)) is None and cache.counts().frames == 0
+
+
+def test_an_excluded_video_keeps_no_frame():
+    cache = DecodedFrameCache(budget_bytes=10 * FRAME_BYTES)
+    cache.put(_key(0), _frame(1))
+    cache.exclude(_key(0)[0])
+    cache.put(_key(1), _frame(2))
+    assert cache.counts().frames == 0 and cache.get(_key(1)) is None
