@@ -157,14 +157,12 @@ def _outcome(decode, *args, **kwargs):
 
 
 @pytest.mark.parametrize("tolerance_s", [TOLERANCE_S, 0.5])
-@pytest.mark.parametrize("hevc_listed", [False, True], ids=["by_codec", "by_seek"])
-def test_an_open_gop_video_is_never_served_from_the_cache(monkeypatch, tmp_path: Path, tolerance_s, hevc_listed):
+def test_an_open_gop_video_is_never_served_from_the_cache(tmp_path: Path, tolerance_s: float):
     """x265's open GOPs: a seek that lands past a keyframe's leading frames makes a call's frames depend on its first
     timestamp (LeRobot's decoder then returns another frame, or raises), so a frame kept from one call would be
-    wrong for another. Every call gets exactly LeRobot's outcome, and the video is excluded from the cache: HEVC is
-    not among the closed-GOP codecs, and were it listed, the first seek that lands past its timestamp excludes it."""
-    if hevc_listed:
-        monkeypatch.setattr(sparse_video_decoding, "CLOSED_GOP_CODECS", frozenset({"av1", "h264", "hevc"}))
+    wrong for another. HEVC is not among the closed-GOP codecs: every call gets exactly LeRobot's outcome, and the
+    video is excluded from the cache. (The seek checks that exclude a listed codec's open-GOP file are pinned in
+    ``test_sparse_video_decoding.py``, on a video where the seeks land past.)"""
     path = _encode_video(tmp_path / "video.mp4", shade_step=7, vcodec="hevc", gop=10)
     calls = [[24 / FPS], [0.0, 24 / FPS], [25 / FPS], [0.0, 25 / FPS], [24 / FPS, 28 / FPS], [3 / FPS, 24 / FPS]]
     calls += [[index / FPS] for index in range(FRAMES)] + [[0.0, index / FPS] for index in range(FRAMES)]
@@ -175,10 +173,9 @@ def test_an_open_gop_video_is_never_served_from_the_cache(monkeypatch, tmp_path:
             assert actual is expected, timestamps
         else:
             assert isinstance(actual, torch.Tensor) and torch.equal(actual, expected), timestamps
-    if not hevc_listed:
-        cache = decoded_frame_cache.process_cache()
-        assert cache.is_excluded(decoded_frame_cache.video_file_identity(str(path)))
-        assert cache.counts().frames == 0
+    cache = decoded_frame_cache.process_cache()
+    assert cache.is_excluded(decoded_frame_cache.video_file_identity(str(path)))
+    assert cache.counts().frames == 0
 
 
 def test_a_closed_gop_video_is_kept(video: Path):

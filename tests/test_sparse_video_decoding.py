@@ -421,9 +421,10 @@ def test_threads_decoding_one_video_at_once_each_get_lerobots_frames(tmp_path):
 
 @pytest.mark.parametrize("tolerance_s", [TOLERANCE_S, 0.5])
 def test_frames_kept_by_the_cache_are_lerobots_whatever_the_call_order(video: Path, monkeypatch, tolerance_s):
-    """Calls whose frames depend on their first timestamp where a seek lands past an open-GOP keyframe (frames 24 and
-    25 of the HEVC video), in both orders, each through a fresh cache: every call gets LeRobot's own outcome, also
-    with HEVC listed among the closed-GOP codecs (the seeks that land past then exclude the video)."""
+    """Calls around frames 24 and 25, in both orders, each sequence through a fresh cache, on every codec of the
+    fixture with HEVC listed among the closed-GOP codecs: every call gets LeRobot's own outcome. On the HEVC video a
+    seek lands past an open-GOP keyframe there and the frames depend on the call's first timestamp, so only the seek
+    checks keep the cache from serving another call's frame."""
     monkeypatch.setattr(sparse_video_decoding, "CLOSED_GOP_CODECS", frozenset({"av1", "h264", "hevc"}))
     sparse_through_cache = functools.partial(sparse_video_decoding.decode_video_frames_sparse, backend="pyav")
     cache = decoded_frame_cache.process_cache()
