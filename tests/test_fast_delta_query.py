@@ -7,9 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import datasets
 import pyarrow as pa
 import pytest
 import torch
+from datasets.table import InMemoryTable
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.factory import resolve_delta_timestamps
@@ -102,11 +104,50 @@ def test_items_equal_lerobot_on_a_table_with_an_indices_mapping(two_embodiment_d
     read the underlying rows directly would get other frames than LeRobot's."""
     delta_timestamps = _delta_timestamps("mxt_plus", two_embodiment_dataset)
     stock, fast = _datasets(two_embodiment_dataset, delta_timestamps=delta_timestamps, return_uint8=True)
+    fast[0]  # the reader's columns of the table before the swap are kept; they must not serve the new table
     for dataset in (stock, fast):
         table = dataset.reader.hf_dataset
         dataset.reader.hf_dataset = table.select(range(len(table) - 1, -1, -1))
         assert dataset.reader.hf_dataset._indices is not None
     _assert_same_items(stock, fast)
+
+
+def _rechunked(table: datasets.Dataset, rows_per_chunk: int) -> datasets.Dataset:
+    """``table`` with its arrow table cut into chunks of ``rows_per_chunk`` rows, LeRobot's transform set."""
+    arrow = pa.Table.from_batches(table.data.table.to_batches(max_chunksize=rows_per_chunk))
+    rechunked = datasets.Dataset(InMemoryTable(arrow), info=table.info.copy(), split=table.split)
+    rechunked.set_transform(hf_transform_to_torch)
+    return rechunked
+
+
+def test_items_equal_lerobot_on_a_table_of_small_chunks(two_embodiment_dataset, stock_reader_first):
+    """Chunks of 7 rows: action chunks and future frames cross chunk boundaries inside one query."""
+    delta_timestamps = _delta_timestamps("mxt_plus", two_embodiment_dataset)
+    stock, fast = _datasets(two_embodiment_dataset, delta_timestamps=delta_timestamps, return_uint8=True)
+    for dataset in (stock, fast):
+        dataset.reader.hf_dataset = _rechunked(dataset.reader.hf_dataset, 7)
+    assert fast.reader.hf_dataset.data.column(layout.ACTION_KEY).num_chunks > 4
+    _assert_same_items(stock, fast)
+    assert all(isinstance(view, fast_delta_query.NumericColumn) for view in fast.reader._columns_for_format().values())
+
+
+def test_a_transform_over_some_columns_is_queried_as_lerobot_does(two_embodiment_dataset, stock_reader_first):
+    """LeRobot's transform on a subset of the columns, the others passed through: not the format single columns
+    stand in for, so LeRobot's own query answers, with its outcome."""
+    stock, fast = _datasets(two_embodiment_dataset, delta_timestamps=_delta_timestamps("act", two_embodiment_dataset))
+    outcomes = []
+    for dataset in (stock, fast):
+        others = [key for key in dataset.hf_dataset.column_names if key != layout.ACTION_KEY]
+        dataset.hf_dataset.set_transform(hf_transform_to_torch, columns=others, output_all_columns=True)
+        try:
+            outcomes.append(dataset[3])
+        except Exception as error:
+            outcomes.append(type(error))
+    assert fast.reader._columns_for_format() is None
+    if isinstance(outcomes[0], dict):
+        _assert_same_item(outcomes[0], outcomes[1], 3)
+    else:
+        assert outcomes[1] is outcomes[0]
 
 
 def test_items_equal_lerobot_on_image_dataset(image_dataset, stock_reader_first):
@@ -163,41 +204,163 @@ OTHER_COLUMNS = {
     "null_value": pa.array([[1.0], [None]], pa.list_(pa.float32(), 1)),
     "nested_list": pa.array([[[1.0]], [[2.0]]], pa.list_(pa.list_(pa.float32(), 1), 1)),
     "uint64": pa.array([1, 2], pa.uint64()),
+    "empty_int_list": pa.array([[], []], pa.list_(pa.int32(), 0)),  # the transform makes float tensors of them
+    "empty_bool_list": pa.array([[], []], pa.list_(pa.bool_(), 0)),
 }
+
+
+def _transform_rows(column: pa.ChunkedArray | pa.Array, positions: list[int]) -> torch.Tensor:
+    """What LeRobot's query makes of rows ``positions``: the transform's tensor of each row's Python value, stacked."""
+    values = column.to_pylist()
+    return torch.stack(hf_transform_to_torch({"x": [values[p] for p in positions]})["x"])
 
 
 @pytest.mark.parametrize("name", NUMERIC_COLUMNS)
 def test_numeric_rows_equal_the_transforms_rows(name):
     """Read from arrow's buffers, the rows are what LeRobot's transform makes of their Python values, stacked."""
-    table = pa.table({"x": NUMERIC_COLUMNS[name]})
-    expected = torch.stack(hf_transform_to_torch({"x": table.column("x").to_pylist()})["x"])
-    rows = fast_delta_query.numeric_rows(table, "x")
+    column = (
+        pa.chunked_array(NUMERIC_COLUMNS[name])
+        if isinstance(NUMERIC_COLUMNS[name], pa.Array)
+        else NUMERIC_COLUMNS[name]
+    )
+    positions = [2, 0, 1, 1] if len(column) == 3 else [1, 0, 2]
+    expected = _transform_rows(column, positions)
+    rows = fast_delta_query.NumericColumn.of("x", column).rows(positions)
     assert rows.dtype == expected.dtype and rows.shape == expected.shape
     assert torch.equal(rows, expected)
 
 
+def test_numeric_rows_gathered_across_chunks():
+    """Chunks of other lengths, an empty one and a sliced one: each row is found in its own chunk, also in one
+    query that spans several, and the result owns its memory (the chunks are read-only views of arrow's buffers)."""
+    lengths = [3, 0, 5, 1, 4]
+    rows = pa.array([[float(i), -float(i)] for i in range(1 + sum(lengths))], pa.list_(pa.float32(), 2)).slice(1)
+    offsets = [sum(lengths[:i]) for i in range(len(lengths))]
+    column = pa.chunked_array([rows.slice(o, n) for o, n in zip(offsets, lengths, strict=True)])
+    numeric = fast_delta_query.NumericColumn.of("x", column)
+    for positions in ([0], [2, 3], [3, 4, 5, 6, 7], [7, 8, 9, 12], [12, 0, 8, 3], list(range(len(column)))):
+        gathered = numeric.rows(positions)
+        assert torch.equal(gathered, _transform_rows(column, positions)), positions
+    for positions in ([3, 4, 5], list(range(len(column)))):  # within one chunk, and spanning chunks
+        gathered = numeric.rows(positions)
+        gathered += 100  # writable, and not the table's memory
+        assert torch.equal(numeric.rows(positions), _transform_rows(column, positions))
+
+
+@pytest.mark.parametrize("positions", [[-1], [13], [0, 13], []])
+def test_numeric_rows_out_of_range_name_the_column(positions):
+    """A position outside the table raises, naming the column: a negative one would otherwise index from a chunk's
+    end."""
+    chunks = [pa.array([1.0, 2.0, 3.0], pa.float32()), pa.array([], pa.float32()), pa.array([4.0] * 10, pa.float32())]
+    numeric = fast_delta_query.NumericColumn.of("observation.state", pa.chunked_array(chunks))
+    with pytest.raises(IndexError, match=r"column 'observation.state': the table has 13 rows"):
+        numeric.rows(positions)
+
+
+def test_numeric_rows_follow_the_default_dtype_of_each_call():
+    """LeRobot's transform asks torch for its default dtype on every call; so does the buffer path."""
+    column = pa.chunked_array([pa.array([0.1, 0.2], pa.float64())])
+    numeric = fast_delta_query.NumericColumn.of("x", column)
+    assert numeric.rows([0]).dtype == torch.float32
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        rows, expected = numeric.rows([0, 1]), _transform_rows(column, [0, 1])
+    finally:
+        torch.set_default_dtype(previous)
+    assert rows.dtype == expected.dtype == torch.float64 and torch.equal(rows, expected)
+
+
+@pytest.mark.parametrize("episodes", [None, [1, 2]])
 def test_the_reader_reads_every_numeric_delta_column_from_arrow(
-    two_embodiment_dataset, stock_reader_first, monkeypatch
+    two_embodiment_dataset, stock_reader_first, monkeypatch, episodes
 ):
-    """The arrow path is the one taken: items equal to LeRobot's through the transform would hide its loss."""
+    """The buffer path is the one taken: items equal to LeRobot's through the transform would hide its loss."""
     delta_timestamps = _delta_timestamps("mxt_plus", two_embodiment_dataset)
-    _, fast = _datasets(two_embodiment_dataset, delta_timestamps=delta_timestamps)
-    read, real = [], fast_delta_query.numeric_rows
+    _, fast = _datasets(two_embodiment_dataset, episodes=episodes, delta_timestamps=delta_timestamps)
+    read, real = [], fast_delta_query.NumericColumn.of
 
-    def counted(table, key):
-        rows = real(table, key)
-        read.append((key, rows is not None))
-        return rows
+    def counted(name, column):
+        numeric = real(name, column)
+        read.append(numeric is not None)
+        return numeric
 
-    monkeypatch.setattr(fast_delta_query, "numeric_rows", counted)
+    monkeypatch.setattr(fast_delta_query.NumericColumn, "of", staticmethod(counted))
     fast[3]
     asked = {key for key in delta_timestamps if key not in fast.meta.video_keys} | {"timestamp"}
-    assert {key for key, from_arrow in read if from_arrow} == asked
+    assert len(read) == len(asked) and all(read)
+    views = fast.reader._columns_for_format()
+    assert set(views) == asked
+    assert all(isinstance(view, fast_delta_query.NumericColumn) for view in views.values())
 
 
 @pytest.mark.parametrize("name", OTHER_COLUMNS)
 def test_other_columns_keep_the_transforms_path(name):
-    assert fast_delta_query.numeric_rows(pa.table({"x": OTHER_COLUMNS[name]}), "x") is None
+    assert fast_delta_query.NumericColumn.of("x", pa.chunked_array([OTHER_COLUMNS[name]])) is None
+
+
+class _CountingEpisodes:
+    """``meta.episodes`` with its row reads counted."""
+
+    def __init__(self, episodes) -> None:
+        self.episodes, self.reads = episodes, 0
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __getitem__(self, index):
+        self.reads += 1
+        return self.episodes[index]
+
+
+def test_each_episode_row_is_read_once(two_embodiment_dataset, stock_reader_first):
+    """LeRobot formats an episode's metadata row three times per item; the reader keeps LeRobot's own reads of it
+    (bounds, video start time and path) and reads them again once ``meta.episodes`` is replaced."""
+    delta_timestamps = _delta_timestamps("mxt_plus", two_embodiment_dataset)
+    stock, fast = _datasets(two_embodiment_dataset, delta_timestamps=delta_timestamps, return_uint8=True)
+    counting = _CountingEpisodes(fast.meta.episodes)
+    fast.meta.episodes = counting
+    _assert_same_items(stock, fast)
+    reads_per_episode = 1 + len(fast.meta.video_keys)  # the row, and LeRobot's get_video_file_path
+    assert counting.reads == reads_per_episode * fast.meta.total_episodes
+    # a replaced table of episodes is read anew
+    replaced = _CountingEpisodes(counting.episodes)
+    fast.meta.episodes = replaced
+    _assert_same_item(stock[0], fast[0], 0)
+    assert replaced.reads == reads_per_episode
+
+
+def test_the_copied_lerobot_methods_match_the_installed_lerobot():
+    """The overrides that keep episode reads copy LeRobot 0.6.1's code; a LeRobot whose methods differ turns them
+    off (and this test red, to copy the new code)."""
+    assert fast_delta_query.EPISODE_READS_KEPT
+    assert fast_delta_query._lerobot_methods_are_as_copied()
+
+
+def test_lerobot_methods_unlike_the_copies_run_as_lerobot_does(two_embodiment_dataset, stock_reader_first, monkeypatch):
+    monkeypatch.setattr(fast_delta_query, "EPISODE_READS_KEPT", False)
+    delta_timestamps = _delta_timestamps("mxt_plus", two_embodiment_dataset)
+    stock, fast = _datasets(two_embodiment_dataset, delta_timestamps=delta_timestamps, return_uint8=True)
+    counting = _CountingEpisodes(fast.meta.episodes)
+    fast.meta.episodes = counting
+    _assert_same_items(stock, fast)
+    assert counting.reads == 3 * len(fast)  # LeRobot's three reads per item
+
+
+@pytest.mark.parametrize("case", ["depth", "two cameras"])
+def test_depth_and_several_cameras_keep_lerobots_video_query(
+    two_embodiment_dataset, stock_reader_first, monkeypatch, case
+):
+    _, fast = _datasets(two_embodiment_dataset, delta_timestamps=_delta_timestamps("mxt_plus", two_embodiment_dataset))
+    lerobots = []
+    monkeypatch.setattr(DatasetReader, "_query_videos", lambda self, query, ep_idx: lerobots.append(query) or {})
+    query = {layout.IMAGE_KEY: [0.0]}
+    if case == "depth":
+        monkeypatch.setattr(type(fast.meta), "depth_keys", property(lambda meta: [layout.IMAGE_KEY]))
+    else:
+        query["observation.images.second"] = [0.0]
+    assert fast.reader._query_videos(query, 0) == {}
+    assert lerobots == [query]
 
 
 def test_spawned_worker_unpickles_the_column_view_reader(two_embodiment_dataset, stock_reader_first):
