@@ -130,9 +130,9 @@ class NumericColumn:
 
     def rows(self, positions: list[int]) -> torch.Tensor:
         """The rows at ``positions`` (0-based in the table), stacked, in a tensor of their own."""
+        if not positions or min(positions) < 0 or max(positions) >= len(self):
+            raise IndexError(f"rows {list(positions)} of column {self.name!r}: the table has {len(self)} rows")
         positions = np.asarray(positions, dtype=np.int64)
-        if not positions.size or positions.min() < 0 or positions.max() >= len(self):
-            raise IndexError(f"rows {positions.tolist()} of column {self.name!r}: the table has {len(self)} rows")
         chunk_ids = np.searchsorted(self._ends, positions, side="right")
         first = chunk_ids[0]
         if (chunk_ids == first).all():
@@ -187,16 +187,14 @@ class ColumnViewDatasetReader(DatasetReader):
         its format changes; ``None`` unless the table carries LeRobot's own column-wise transform, the one that
         single columns can stand in for."""
         source, fmt = self.hf_dataset, self.hf_dataset.format  # ``format`` lists the columns: read it once
-        if (
-            fmt["type"] != "custom"
-            or fmt["format_kwargs"].get("transform") is not hf_transform_to_torch
-            or set(fmt["columns"]) != set(source.column_names)  # the transform over every column
-            or fmt["output_all_columns"]
-        ):
-            return None
         cached = self.__dict__.get("_egox_column_cache")
         if cached is None or cached[0] is not source or cached[1] != fmt:
-            cached = (source, fmt, {})
+            lerobots_transform = (
+                fmt["type"] == "custom"
+                and fmt["format_kwargs"].get("transform") is hf_transform_to_torch
+                and set(fmt["columns"]) == set(source.column_names)  # over every column
+            )
+            cached = (source, fmt, {} if lerobots_transform else None)
             self._egox_column_cache = cached
         return cached[2]
 

@@ -132,13 +132,13 @@ def test_items_equal_lerobot_on_a_table_of_small_chunks(two_embodiment_dataset, 
 
 
 def test_a_transform_over_some_columns_is_queried_as_lerobot_does(two_embodiment_dataset, stock_reader_first):
-    """LeRobot's transform on a subset of the columns, the others passed through: not the format single columns
-    stand in for, so LeRobot's own query answers, with its outcome."""
+    """LeRobot's transform on every column but the action: not the format that single columns stand in for (a
+    numeric column read from the buffers would be a tensor), so LeRobot's own query answers, with its outcome."""
     stock, fast = _datasets(two_embodiment_dataset, delta_timestamps=_delta_timestamps("act", two_embodiment_dataset))
     outcomes = []
     for dataset in (stock, fast):
         others = [key for key in dataset.hf_dataset.column_names if key != layout.ACTION_KEY]
-        dataset.hf_dataset.set_transform(hf_transform_to_torch, columns=others, output_all_columns=True)
+        dataset.hf_dataset.set_transform(hf_transform_to_torch, columns=others)
         try:
             outcomes.append(dataset[3])
         except Exception as error:
