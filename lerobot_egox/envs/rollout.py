@@ -24,16 +24,28 @@ class Transition:
     terminated: bool
 
 
-def expert_rollout(env: EgoXEnv, seed: int, max_steps: int | None = None) -> Iterator[Transition]:
+def expert_rollout(
+    env: EgoXEnv, seed: int, max_steps: int | None = None, frames_after_success: int = 0
+) -> Iterator[Transition]:
     """Reset ``env`` with ``seed``, make its expert with a generator seeded ``seed``, and yield one transition per
-    step until the task is solved or ``max_steps`` steps (default: the task's episode length) have run."""
+    step until the task is solved or ``max_steps`` steps (default: the task's episode length) have run.
+
+    With ``frames_after_success``, the rollout goes on after the first solved step while the expert is still
+    finishing its plan (a release and lift: success is read the moment the hand lets go), for at most that many more
+    steps: a demo that stopped at the first solved step would show the last motion of the task for a frame or two.
+    """
     observation, _ = env.reset(seed=seed)
     expert = make_expert(env, np.random.default_rng(seed))
+    steps_after_success: int | None = None
     for _ in range(max_steps or simulated_task(env.task).episode_steps):
         action = expert.act()
         next_observation, _, terminated, _, info = env.step(action)
         yield Transition(observation, action, next_observation, info, terminated)
-        if terminated:
+        if steps_after_success is not None:
+            steps_after_success += 1
+        elif terminated:
+            steps_after_success = 0
+        if steps_after_success is not None and (steps_after_success >= frames_after_success or expert.done):
             return
         observation = next_observation
 

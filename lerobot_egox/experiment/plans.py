@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, replace
 
 from lerobot_egox.commands import CPU_NUM_WORKERS, cpu_train_env
 from lerobot_egox.envs.registration import DEFAULT_EPISODE_STEPS, EMBODIMENT_NAMES, SIMULATED, TASK_NAMES
-from lerobot_egox.scripts.collect import DEFAULT_ATTEMPTS_PER_EPISODE
+from lerobot_egox.scripts.collect import DEFAULT_ATTEMPTS_PER_EPISODE, DEFAULT_FRAMES_AFTER_SUCCESS
 
 # The paper's Fig. 4 (embodiment dreaming ablation) evaluates MXT against MXT+ on Scoop for these embodiments.
 FIG4_TASK = "scoop"
@@ -27,6 +27,8 @@ FIG4_METHODS: tuple[str, ...] = ("mxt_pretrained", "mxt_plus_pretrained")
 # collection seed a plan can use (checked in build_stages), so no evaluation scene was ever demonstrated.
 COLLECT_SEED = 0
 COLLECT_ATTEMPTS_PER_DEMO = DEFAULT_ATTEMPTS_PER_EPISODE  # egox-collect's own default
+# egox-collect's own default, passed explicitly so that it is part of every collection stage's key
+COLLECT_FRAMES_AFTER_SUCCESS = DEFAULT_FRAMES_AFTER_SUCCESS
 EVAL_SEED = 100_000
 TRAIN_SEED = 1000
 

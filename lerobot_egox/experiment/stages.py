@@ -16,6 +16,7 @@ from lerobot_egox.commands import console_script, lerobot_eval_command, lerobot_
 from lerobot_egox.envs.registration import SIMULATED, VARIANTS
 from lerobot_egox.experiment.plans import (
     COLLECT_ATTEMPTS_PER_DEMO,
+    COLLECT_FRAMES_AFTER_SUCCESS,
     COLLECT_SEED,
     EVAL_SEED,
     TRAIN_SEED,
@@ -115,6 +116,7 @@ def build_stages(plan: Plan) -> list[Stage]:
                 f"--root={output}",
                 f"--seed={COLLECT_SEED}",
                 f"--max_attempts={COLLECT_ATTEMPTS_PER_DEMO * demos}",
+                f"--frames_after_success={COLLECT_FRAMES_AFTER_SUCCESS}",
                 "--image_size",
                 str(plan.image_size[0]),
                 str(plan.image_size[1]),

@@ -21,6 +21,7 @@ from lerobot_egox.library_output import quiet_library_output
 from lerobot_egox.scripts.flags import add_flag
 
 DEFAULT_ATTEMPTS_PER_EPISODE = 3  # --max_attempts defaults to this many expert attempts (seeds) per kept episode
+DEFAULT_FRAMES_AFTER_SUCCESS = 30  # 2 s at layout.FPS: the expert's last motion (a release and lift) takes about 1 s
 
 
 def slot_values(vector: layout.Vector, values: np.ndarray, sizes: dict[str, int]) -> dict[str, np.ndarray]:
@@ -55,9 +56,13 @@ def collect(
     repo_id: str | None = None,
     progress: bool = True,
     retarget_hand: str | None = None,
+    frames_after_success: int = DEFAULT_FRAMES_AFTER_SUCCESS,
 ) -> dict:
     """Record ``episodes`` expert episodes (seeds ``seed``, ``seed + 1``, ...) into an EgoX dataset at ``root``;
     with ``retarget_hand`` (the human only), the kept episodes' fingertips also retargeted to that robot's hand.
+    An episode goes on for up to ``frames_after_success`` steps after the task is first solved while the expert
+    finishes its last motion (:func:`~lerobot_egox.envs.rollout.expert_rollout`), and is kept when the task is
+    solved at its last frame.
 
     Returns counts: ``kept``, ``attempts``, ``successes`` and ``frames``. Raises if fewer than ``episodes``
     episodes could be kept within ``max_attempts`` (default ``DEFAULT_ATTEMPTS_PER_EPISODE * episodes``), so the
@@ -83,6 +88,7 @@ def collect(
     counts = {"kept": 0, "attempts": 0, "successes": 0, "frames": 0}
     settings = {"embodiment": embodiment, "task": task, "variant": variant, "seed": seed, "keep_failed": keep_failed}
     settings["max_attempts"] = max_attempts
+    settings["frames_after_success"] = frames_after_success
     settings |= retarget_settings(retarget_hand)
     writer = EgoXDatasetWriter(root, repo_id=repo_id, image_size=image_size, source="egox-collect", settings=settings)
     bar = tqdm(total=episodes, desc=f"{embodiment}/{task}/{variant}", unit="episode", disable=not progress)
@@ -96,7 +102,7 @@ def collect(
             episode_seed = seed + counts["attempts"]
             counts["attempts"] += 1
             frames, info = [], {}
-            for step in expert_rollout(env, episode_seed, steps):
+            for step in expert_rollout(env, episode_seed, steps, frames_after_success):
                 frames.append(
                     {
                         "embodiment": embodiment,
@@ -163,6 +169,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     add_flag(parser, "--max_steps", deprecated="--max-steps", type=int, help="default: the task's episode length")
     parser.add_argument(
+        "--frames_after_success",
+        type=int,
+        default=DEFAULT_FRAMES_AFTER_SUCCESS,
+        help="steps recorded after the task is first solved, while the expert finishes its last motion",
+    )
+    parser.add_argument(
         "--retarget_hand",
         choices=RETARGET_HANDS,
         help="human only: also write the fingertips retargeted to this robot's hand joints (ee_joints)",
@@ -182,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         max_steps=args.max_steps,
         repo_id=args.repo_id,
         retarget_hand=args.retarget_hand,
+        frames_after_success=args.frames_after_success,
     )
     print(
         f"{args.root}: kept {counts['kept']} episodes ({counts['frames']} frames); expert success "

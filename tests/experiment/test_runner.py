@@ -207,6 +207,14 @@ def test_sigterm_during_a_stage_ends_its_tool_before_the_lock_is_released(tmp_pa
         pass
 
 
+def _cmdline(process: psutil.Process) -> list[str]:
+    """``process``'s command line; empty once it has ended."""
+    try:
+        return process.cmdline()
+    except psutil.Error:
+        return []
+
+
 def test_a_tool_left_running_by_a_killed_run_keeps_the_folder_locked(tmp_path):
     """``kill -9`` of egox-experiment skips its exit path, so its running tool lives on; a second run must not take
     the folder (and resume or empty the stage under that tool) until the tool has ended."""
@@ -221,8 +229,11 @@ def test_a_tool_left_running_by_a_killed_run_keeps_the_folder_locked(tmp_path):
     )
     parent = psutil.Popen([sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.DEVNULL)
     deadline, tools = time.monotonic() + 60, []
-    while not tools and time.monotonic() < deadline:  # the stage's tool, not the git of its code fingerprint
-        tools = [child for child in parent.children() if "time.sleep(120)" in " ".join(child.cmdline())]
+    tool_cmdline = [sys.executable, "-c", "import time; time.sleep(120)"]
+    while not tools and time.monotonic() < deadline:
+        # the stage's tool by its whole command line: not the git of its code fingerprint, nor a child forked but not
+        # yet exec'd, whose command line is still the parent's (which holds the tool's as text)
+        tools = [child for child in parent.children() if _cmdline(child) == tool_cmdline]
         time.sleep(0.1)
     (tool,) = tools
     parent.kill()

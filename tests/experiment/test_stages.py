@@ -71,6 +71,18 @@ def test_act_baseline_uses_stock_act_with_mxt_chunk():
 
 
 @pytest.mark.parametrize("plan_name", sorted(PLANS))
+def test_every_collection_names_its_frames_after_success(plan_name):
+    """egox-collect's tail after success shapes the demos: passed explicitly, it is part of the stage key, so demos
+    collected with another tail are not taken for these."""
+    from lerobot_egox.scripts.collect import DEFAULT_FRAMES_AFTER_SUCCESS
+
+    collections = [stage for stage in build_stages(PLANS[plan_name]) if stage.kind == "collect"]
+    assert collections
+    for stage in collections:
+        assert f"--frames_after_success={DEFAULT_FRAMES_AFTER_SUCCESS}" in stage.command
+
+
+@pytest.mark.parametrize("plan_name", sorted(PLANS))
 def test_evaluation_seeds_are_disjoint_from_collection_seeds(plan_name):
     for stage in build_stages(PLANS[plan_name]):
         args = dict(a.lstrip("-").split("=", 1) for a in stage.command[1:] if a.startswith("--") and "=" in a)

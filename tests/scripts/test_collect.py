@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from lerobot_egox import layout
-from lerobot_egox.scripts.collect import DEFAULT_ATTEMPTS_PER_EPISODE, collect, main
+from lerobot_egox.scripts.collect import DEFAULT_ATTEMPTS_PER_EPISODE, DEFAULT_FRAMES_AFTER_SUCCESS, collect, main
 from lerobot_egox.scripts.flags import deprecation_note
 from lerobot_egox.validation import validate_dataset
 
@@ -56,6 +56,15 @@ def test_successful_expert_episode_is_kept(tmp_path):
     assert validate_dataset(root) == []
     settings = json.loads((root / "meta" / "egox.json").read_text())["sources"][0]["settings"]
     assert settings["seed"] == 1 and settings["max_attempts"] == DEFAULT_ATTEMPTS_PER_EPISODE  # the seeds it may use
+    assert settings["frames_after_success"] == DEFAULT_FRAMES_AFTER_SUCCESS
+    # the episode goes on after the first solved step, as the expert's rollout with that tail does
+    from lerobot_egox.envs.egox_env import EgoXEnv
+    from lerobot_egox.envs.rollout import expert_rollout
+
+    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+    without_tail = len(list(expert_rollout(env, 1)))
+    assert counts["frames"] == len(list(expert_rollout(env, 1, frames_after_success=DEFAULT_FRAMES_AFTER_SUCCESS)))
+    assert counts["frames"] > without_tail
 
 
 def test_retarget_hand_writes_the_human_fingertips_as_the_robot_hand_joints(tmp_path):
