@@ -32,7 +32,7 @@ def expert_rollout(
 
     With ``frames_after_success``, the rollout goes on after the first solved step while the expert is still
     finishing its plan (a release and lift: success is read the moment the hand lets go), for at most that many more
-    steps: a demo that stopped at the first solved step would show the last motion of the task for a frame or two.
+    steps: a demo that stopped at the first solved step would show the last motion of the task for two or three frames.
     """
     observation, _ = env.reset(seed=seed)
     expert = make_expert(env, np.random.default_rng(seed))
