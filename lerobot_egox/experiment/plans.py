@@ -136,7 +136,9 @@ class Plan:
     act_args: tuple[str, ...] = ()
     finetune_args: tuple[str, ...] = ()
     cpu_threads: bool = False  # lerobot-train on each policy's fastest torch thread count (commands.cpu_train_env)
-    step_s: dict[str, float] = field(default_factory=dict)  # seconds per training step by policy type
+    step_s: dict[str, float] = field(default_factory=dict)  # seconds per training step on one target, by policy type
+    # seconds per step on the pretraining mixture (a batch of every embodiment), by policy type; default step_s
+    pretrain_step_s: dict[str, float] = field(default_factory=dict)
     policy_step_s: float = 0.0  # seconds of policy inference per env step in evaluation
     cost_source: str = ""
 
@@ -169,8 +171,10 @@ class Plan:
         """Environment variables of a ``lerobot-train`` run of ``policy_type``."""
         return cpu_train_env(policy_type) if self.cpu_threads else {}
 
-    def train_estimate_s(self, policy_type: str, steps: int) -> float:
-        return PROCESS_START_S + steps * self.step_s[policy_type]
+    def train_estimate_s(self, policy_type: str, steps: int, *, mixture: bool = False) -> float:
+        """A lerobot-train run of ``steps`` steps, on the pretraining mixture or on one target's demos."""
+        costs = self.pretrain_step_s if mixture else {}
+        return PROCESS_START_S + steps * costs.get(policy_type, self.step_s[policy_type])
 
     def eval_estimate_s(self, embodiment: str, task: str) -> float:
         """Upper bound of a lerobot-eval run: every episode at full length (success ends an episode early)."""
@@ -251,13 +255,15 @@ PLANS: dict[str, Plan] = {
         mxt_args=COSINE_SCHEDULE_ARGS,
         finetune_args=COSINE_SCHEDULE_ARGS,
         act_args=CPU_ACT_ARGS,
-        # Batch 32: MXT+ 160 samples/s (0.2 s per step) and ACT 1.0 s per step measured with those settings on the
-        # idle machine (2026-12-16); MXT scaled from MXT+ by their ratio at batch 8 (docs/mxt_plus.md, 45.0 / 31.5)
-        step_s={"act": 1.0, "mxt_plus": 0.2, "mxt": 0.14},
+        # Batch 32, each stage alone on the machine. ACT 1.0 s per step (2026-12-16). The third cpu run's stages
+        # (docs/results/exp_cpu/stages.json, 2026-12-18): 3,000 finetuning steps on xArm7 Scoop in 7m08s (MXT+) and
+        # 5m38s (MXT); 8,000 pretraining steps on the mixture of ten (embodiment, task) datasets in 45m13s and 34m21s
+        step_s={"act": 1.0, "mxt_plus": 0.14, "mxt": 0.11},
+        pretrain_step_s={"mxt_plus": 0.34, "mxt": 0.26},
         policy_step_s=0.004,  # a 12 ms chunk every 10 env steps (docs/mxt_plus.md), ACT 39 ms at its chunk of 100
         cost_source=(
             "collection and env speeds from docs/simulation.md, training step costs of lerobot-train at batch 32 "
-            "measured on the idle 2-core CPU (MXT scaled from MXT+)"
+            "measured alone on the 2-core CPU (ACT 2026-12-16, MXT+ and MXT in the cpu run of 2026-12-18)"
         ),
     ),
     "paper": Plan(

@@ -132,7 +132,9 @@ def build_stages(plan: Plan) -> list[Stage]:
             "collect", f"collect/{embodiment}_{task}_{demos}", command, [], estimate, embodiment=embodiment, task=task
         )
 
-    def train(name: str, dataset: Stage, policy_args: list[str], policy_type: str, steps: int, inputs, **info):
+    def train(
+        name: str, dataset: Stage, policy_args: list[str], policy_type: str, steps: int, inputs, mixture=False, **info
+    ):
         def command(output: str) -> list[str]:
             return lerobot_train_command(
                 dataset.output,
@@ -148,7 +150,7 @@ def build_stages(plan: Plan) -> list[Stage]:
                 seed=TRAIN_SEED,
             )
 
-        estimate = plan.train_estimate_s(policy_type, steps)
+        estimate = plan.train_estimate_s(policy_type, steps, mixture=mixture)
         env = plan.train_env(policy_type)
         return graph.add("train", name, command, [dataset, *inputs], estimate, env, steps=steps, **info)
 
@@ -177,6 +179,7 @@ def build_stages(plan: Plan) -> list[Stage]:
                 policy_type,
                 plan.pretrain_steps,
                 [],
+                mixture=True,
                 held_out=[str(t) for t in holdout],
             )
             for policy_type, method in policies.items()

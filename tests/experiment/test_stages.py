@@ -3,7 +3,7 @@ import re
 import pytest
 
 from lerobot_egox.envs.registration import SIMULATED
-from lerobot_egox.experiment.plans import EVAL_SEED, METHODS, PLANS, Target
+from lerobot_egox.experiment.plans import EVAL_SEED, METHODS, PLANS, PROCESS_START_S, Target
 from lerobot_egox.experiment.stages import CELL_ORDER, Stage, build_stages, cells_first
 
 
@@ -124,6 +124,19 @@ def test_stage_folders_carry_the_key_and_commands_use_relative_paths():
         assert re.fullmatch(rf"{stage.kind}/[a-z0-9_]+-{stage.key[:10]}", stage.directory)
         paths = [a.split("=", 1)[1] for a in stage.command[1:] if a.startswith(("--root=", "--output_dir=", "--out="))]
         assert paths == [stage.output]
+
+
+def test_pretrainings_are_estimated_at_the_mixture_step_cost():
+    plan = PLANS["cpu"]
+    stages = by_name(build_stages(plan))
+    for policy_type in ("mxt_plus", "mxt"):
+        assert plan.pretrain_step_s[policy_type] > plan.step_s[policy_type]
+        pretrain = stages[f"pretrain/{policy_type}"]
+        assert pretrain.estimate_s == pytest.approx(
+            PROCESS_START_S + plan.pretrain_steps * plan.pretrain_step_s[policy_type]
+        )
+        finetune = stages[f"train/{policy_type}_pretrained/xarm7_scoop"]
+        assert finetune.estimate_s == pytest.approx(PROCESS_START_S + plan.finetune_steps * plan.step_s[policy_type])
 
 
 def test_cpu_plan_fits_twelve_hours_in_stages_under_two_hours():
