@@ -257,7 +257,7 @@ PLANS: dict[str, Plan] = {
         act_args=CPU_ACT_ARGS,
         # Batch 32, each stage alone on the machine. ACT 1.0 s per step (2026-12-16). The third cpu run's stages
         # (docs/results/exp_cpu/stages.json, 2026-12-18): 3,000 finetuning steps on xArm7 Scoop in 7m08s (MXT+) and
-        # 5m38s (MXT); 8,000 pretraining steps on the mixture of ten (embodiment, task) datasets in 45m13s and 34m21s
+        # 5m38s (MXT); 8,000 pretraining steps on the mixture of seven (embodiment, task) datasets in 45m13s and 34m21s
         step_s={"act": 1.0, "mxt_plus": 0.14, "mxt": 0.11},
         pretrain_step_s={"mxt_plus": 0.34, "mxt": 0.26},
         policy_step_s=0.004,  # a 12 ms chunk every 10 env steps (docs/mxt_plus.md), ACT 39 ms at its chunk of 100
