@@ -17,7 +17,9 @@ Entities (timelines ``frame_index`` and ``time``; frame t is the observation bef
   (:func:`predicted_ee_positions`);
 - ``policy/action_chunk``: the predicted chunk (chunk_size, 57) as a tensor; ``policy`` (text);
 - ``outcome/success`` (0/1, the env's ``is_success`` after the step-t action), ``outcome/score`` (the task score
-  after it: the env's rewards are the score's increments) and ``outcome/reward``;
+  after it: the env's rewards are the score's increments), ``outcome/reward`` and ``outcome/credits/<credit>``
+  (each of the task's credits after it, e.g. Scoop's ``grasped``, ``collected``, ``in_bin``, ``returned``; the score
+  is their mean);
 - ``dreaming/cosine/offset_<k>`` (MXT+ with dreaming): at frame t, the cosine similarity of the dream made at
   frame t - k for offset k with the dreaming target (the centred EMA-teacher latent) of frame t.
 """
@@ -63,6 +65,7 @@ class Rollout:
     successes: np.ndarray  # (T,) bool, the env's is_success after each action
     dream_offsets: tuple[int, ...]  # () without dreaming
     dream_cosines: np.ndarray  # (T, len(dream_offsets)), NaN at frames before the offset
+    credits: dict[str, np.ndarray]  # credit name -> (T,), the task's credit after each action
 
     @property
     def scores(self) -> np.ndarray:
@@ -76,6 +79,8 @@ class Rollout:
     def summary(self) -> str:
         """One line: steps, success, final score and the mean dream cosine per offset."""
         text = f"{len(self.actions)} steps, {'success' if self.success else 'no success'}, score {self.scores[-1]:.3f}"
+        if self.credits:
+            text += " (" + ", ".join(f"{name} {values[-1]:.2f}" for name, values in self.credits.items()) + ")"
         for k, cosine in zip(self.dream_offsets, self.dream_cosines.T, strict=True):
             if not np.isnan(cosine).all():
                 text += f", dream cosine at +{k} frames {np.nanmean(cosine):.3f}"
@@ -199,6 +204,7 @@ def run_rollout(
     finally:
         close_envs(envs)
     steps = data[ACTION].shape[1]
+    rewards = data["reward"][0].numpy().astype(np.float64)
     observations = {key: value[0, :steps].numpy() for key, value in data[OBS_STR].items()}  # the last one is after
     offsets = tuple(policy.config.dream_offsets) if probe.dreams else ()
     cosines = dream_cosines(np.stack(probe.dreams), np.stack(probe.dream_targets), offsets) if offsets else None
@@ -213,11 +219,39 @@ def run_rollout(
         action_masks=observations[layout.ACTION_MASK_KEY],
         actions=data[ACTION][0].numpy(),
         chunks=np.stack(probe.chunks),
-        rewards=data["reward"][0].numpy().astype(np.float64),
+        rewards=rewards,
         successes=data["success"][0].numpy().astype(bool),
         dream_offsets=offsets,
         dream_cosines=cosines if cosines is not None else np.zeros((steps, 0)),
+        credits=replay_credits(embodiment, task, variant, seed, data[ACTION][0].numpy(), np.cumsum(rewards)),
     )
+
+
+def replay_credits(
+    embodiment: str, task: str, variant: str, seed: int, actions: np.ndarray, scores: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The task's credits after each of ``actions`` (T, 57), replayed in a fresh env (physics only, no rendering)
+    from ``seed``: LeRobot's rollout keeps only the reward, and the env is deterministic. ``scores`` (T,), the score
+    the rollout recorded after each action, checks the replay."""
+    from lerobot_egox.envs.egox_env import EgoXEnv
+
+    env = EgoXEnv(embodiment, task, variant, obs_type="agent_pos")
+    replayed, credits = np.zeros(len(actions)), []
+    try:
+        env.reset(seed=seed)
+        for t, action in enumerate(actions):
+            replayed[t] = env.step(action)[4]["score"]
+            credits.append(env.credits)
+    finally:
+        env.close()
+    if not np.allclose(replayed, scores, atol=1e-6):
+        t = int(np.flatnonzero(~np.isclose(replayed, scores, atol=1e-6))[0])
+        raise RuntimeError(
+            f"{embodiment}/{task}/{variant} seed {seed}: replaying the rollout's actions gave score {replayed[t]:.4f} "
+            f"after step {t} where the rollout had {scores[t]:.4f}; the env is not deterministic, so no credits"
+        )
+    names = credits[0] if credits else {}
+    return {name: np.array([step[name] for step in credits], dtype=np.float64) for name in names}
 
 
 def _world_from_body(state: np.ndarray, state_mask: np.ndarray) -> np.ndarray:
@@ -276,6 +310,8 @@ def log_rollout(rec: rr.RecordingStream, rollout: Rollout) -> int:
         rec.log("outcome/success", rr.Scalars(float(rollout.successes[t])))
         rec.log("outcome/score", rr.Scalars(float(scores[t])))
         rec.log("outcome/reward", rr.Scalars(float(rollout.rewards[t])))
+        for name, values in rollout.credits.items():
+            rec.log(f"outcome/credits/{name}", rr.Scalars(float(values[t])))
         for j, k in enumerate(rollout.dream_offsets):
             if t >= k:
                 rec.log(f"dreaming/cosine/offset_{k}", rr.Scalars(float(rollout.dream_cosines[t, j])))

@@ -10,7 +10,14 @@ import pytest
 from rrd_testing import read_rrd
 
 from lerobot_egox import geometry, layout
-from lerobot_egox.rollout_view import Rollout, dream_cosines, predicted_ee_positions, record_rollout, run_rollout
+from lerobot_egox.rollout_view import (
+    Rollout,
+    dream_cosines,
+    predicted_ee_positions,
+    record_rollout,
+    replay_credits,
+    run_rollout,
+)
 
 EMBODIMENT, TASK, VARIANT, SEED = "xarm7", "sort", "ood", 3
 STEPS = 10
@@ -73,6 +80,9 @@ def test_recording_has_the_rollout_entities_and_values(rollout: Rollout, recordi
         "/outcome/success",
         "/outcome/score",
         "/outcome/reward",
+        "/outcome/credits/touched",
+        "/outcome/credits/lifted",
+        "/outcome/credits/placed",
         "/task",
         "/embodiment",
     ):
@@ -93,8 +103,51 @@ def test_recording_has_the_rollout_entities_and_values(rollout: Rollout, recordi
         np.testing.assert_allclose(executed[t][0], path, atol=1e-6)
         assert recording["/outcome/success"]["Scalars:scalars"][t] == [float(rollout.successes[t])]
         assert recording["/outcome/score"]["Scalars:scalars"][t][0] == pytest.approx(rollout.scores[t])
+        for name, values in rollout.credits.items():
+            assert recording[f"/outcome/credits/{name}"]["Scalars:scalars"][t] == [pytest.approx(values[t])]
         assert recording["/masks/action/right_ee_pose"]["Scalars:scalars"][t] == [1.0]
     assert recording["/policy"]["TextLog:text"][None][0].startswith("mxt_plus from ")
+
+
+def test_the_rollout_has_the_tasks_credits_after_each_action(rollout: Rollout):
+    """Sort's three credits, one value per executed action; the score after each action is their mean."""
+    assert list(rollout.credits) == ["touched", "lifted", "placed"]
+    for values in rollout.credits.values():
+        assert values.shape == (STEPS,)
+    np.testing.assert_allclose(np.mean(list(rollout.credits.values()), axis=0), rollout.scores, atol=1e-9)
+    assert "(touched " in rollout.summary()
+
+
+def test_replayed_credits_are_those_the_env_gave_after_each_expert_action():
+    """An expert's actions replayed: every step's credits as the env gave them live, credits that change along the
+    episode (so a replay one step off would differ)."""
+    from lerobot_egox.envs.egox_env import EgoXEnv
+    from lerobot_egox.envs.rollout import expert_rollout
+
+    env = EgoXEnv("xarm7", "scoop", "id", obs_type="agent_pos")
+    seed, steps = 5, 140
+    live = list(expert_rollout(env, seed, max_steps=steps))
+    actions = np.stack([transition.action for transition in live])
+    scores = np.array([transition.info["score"] for transition in live])
+    credits = replay_credits("xarm7", "scoop", "id", seed, actions, scores)
+    assert list(credits) == ["grasped", "collected", "in_bin", "returned"]
+    for name, values in credits.items():
+        np.testing.assert_array_equal(values, [transition.info[name] for transition in live], err_msg=name)
+    changes = np.flatnonzero(np.diff(credits["grasped"]))
+    assert len(changes) == 1 and 0 < changes[0] < steps - 2, "the scoop must be grasped inside the replayed steps"
+
+
+def test_a_replay_that_does_not_reproduce_the_rollouts_scores_is_refused():
+    from lerobot_egox.envs.egox_env import EgoXEnv
+    from lerobot_egox.envs.rollout import expert_rollout
+
+    env = EgoXEnv("xarm7", "scoop", "id", obs_type="agent_pos")
+    live = list(expert_rollout(env, 5, max_steps=60))
+    actions = np.stack([transition.action for transition in live])
+    scores = np.array([transition.info["score"] for transition in live])
+    scores[40:] += 0.25
+    with pytest.raises(RuntimeError, match=r"seed 5: replaying the rollout's actions gave score .* after step 40 "):
+        replay_credits("xarm7", "scoop", "id", 5, actions, scores)
 
 
 def test_success_and_score_are_on_the_timeline(rollout: Rollout, tmp_path: Path):

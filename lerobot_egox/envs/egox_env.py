@@ -154,6 +154,13 @@ class EgoXEnv(gym.Env):
     def task_description(self) -> str:
         return self.task_obj.instruction
 
+    @property
+    def credits(self) -> dict[str, float]:
+        """The task's per-substep credits at the last reset or step (the score is their mean)."""
+        if self._last is None:
+            raise RuntimeError("the env has not been reset: no credits yet")
+        return dict(self._last.credits)
+
     def egox_state(self) -> np.ndarray:
         """The EgoX ``observation.state`` (105,) float32; slots the embodiment lacks stay 0."""
         spec = self.robot.spec

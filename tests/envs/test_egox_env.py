@@ -44,6 +44,18 @@ def test_observation_follows_the_egox_layout(embodiment):
     assert isinstance(raw.task_description, str) and raw.task_description
 
 
+def test_credits_are_the_info_credits_of_the_last_step_and_average_to_the_score():
+    from lerobot_egox.envs.rollout import expert_rollout
+
+    env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
+    with pytest.raises(RuntimeError, match="not been reset"):
+        _ = env.credits
+    for transition in expert_rollout(env, seed=2, max_steps=80):
+        assert env.credits == {name: transition.info[name] for name in ("touched", "lifted", "placed")}
+        assert np.mean(list(env.credits.values())) == pytest.approx(transition.info["score"])
+    assert env.credits["touched"] > 0, "the expert never touched a block: the comparison pins nothing"
+
+
 def test_fu_is_gravity_aligned_and_attached_to_the_main_camera():
     env = EgoXEnv("xarm7", "sort", "id", obs_type="agent_pos")
     env.reset(seed=0)
