@@ -92,6 +92,11 @@ def stage_record(stage: Stage, root: Path) -> dict | None:
     return value if value.get("key") == stage.key else None
 
 
+def stage_records(stages: Sequence[Stage], root: Path) -> list[dict]:
+    """The ``stage.json`` of every done stage of ``stages``, in their order (each stage's wall time, estimate, code)."""
+    return [record for stage in stages if (record := stage_record(stage, root)) is not None]
+
+
 def record_codes(record: dict) -> list[dict | None]:
     """The code fingerprints a stage's record names, each once: of every attempt (records older than ``attempts``:
     its ``code``)."""
@@ -218,7 +223,9 @@ def run_stage(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None)
     wall time in seconds."""
     folder = root / stage.directory
     made_from = None if plan is None else inputs_made(stage, root, plan)
+    resumed_from_step = None
     if stage_status(stage, root, plan) == RESUMABLE:
+        resumed_from_step = checkpointed_step(stage, root)
         command = lerobot_resume_command(stage.output)
         # a checkpoint without attempts.json was made by code that did not record itself
         attempts = _attempts(stage, root) or {"codes": [None], "made_from": made_from}
@@ -243,8 +250,9 @@ def run_stage(stage: Stage, root: Path, plan: Mapping[str, Stage] | None = None)
         "command": [Path(stage.command[0]).name, *stage.command[1:]],
         "inputs": list(stage.inputs),
         "env": stage.env,
-        "seconds": round(seconds, 1),
+        "seconds": round(seconds, 1),  # of the last run of the command only
         "estimate_s": round(stage.estimate_s, 1),
+        "resumed_from_step": resumed_from_step,  # the checkpoint that run resumed from (None: it started afresh)
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),
         "made": uuid.uuid4().hex,  # this making of the stage, for the made_from of the stages made from it
         "code": code,

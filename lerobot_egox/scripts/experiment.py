@@ -4,7 +4,8 @@ Demos come from ``egox-collect``, mixtures from ``egox-merge``, every training f
 evaluation from ``lerobot-eval``, each run as a subprocess in DIR. Each stage is cached under DIR by a key of its
 command and its inputs' keys and skipped when done (and made again when an input was made again after it); a killed
 run resumes (trainings from their last checkpoint). Outputs: DIR/results.json, DIR/results.md, DIR/means.json,
-DIR/plan.json, DIR/fig3.png, DIR/fig4.png and DIR/videos/. See docs/experiments.md.
+DIR/plan.json, DIR/stages.json (the record of every done stage: wall time, estimate, code), DIR/fig3.png,
+DIR/fig4.png and DIR/videos/. See docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from lerobot_egox.experiment.runner import (
     describe,
     run_folder_lock,
     run_stages,
+    stage_records,
     stage_status,
 )
 from lerobot_egox.experiment.stages import STAGE_KINDS, Stage, build_stages
@@ -76,8 +78,10 @@ def check_report_folder(plan: Plan, root: Path) -> None:
 
 
 def report(plan: Plan, stages: list[Stage], root: Path) -> list[dict]:
-    """Write results.json, results.md, fig3.png and fig4.png from every eval stage done so far."""
+    """Write results.json, results.md, means.json, fig3.png and fig4.png from every eval stage done so far, and
+    stages.json from every done stage."""
     rows = collect_rows(stages, root)
+    write_text_atomically(root / "stages.json", json.dumps(stage_records(stages, root), indent=1) + "\n")
     seeds = seeds_record(plan)
     evals = [s for s in stages if s.kind == "eval"]
     plan_stages = {s.name: s for s in stages}

@@ -41,7 +41,11 @@ def test_max_hours_stops_before_a_stage_that_would_not_fit_and_the_next_call_goe
     assert "2 stages, 1 done; estimated time for the rest on this machine: 1h00m" in describe([first, second], tmp_path)
     assert run_stages([first, second], tmp_path, max_hours=0.1, progress=False) == [second]  # one stage always runs
     record = json.loads((tmp_path / second.directory / "stage.json").read_text())
-    assert record["key"] == second.key and record["inputs"] == []
+    assert record["key"] == second.key and record["inputs"] == [] and record["resumed_from_step"] is None
+    assert [record["name"] for record in runner.stage_records([second, first], tmp_path)] == [
+        "eval/second",
+        "eval/first",
+    ]
 
 
 def test_a_record_with_another_key_is_not_done(tmp_path):
@@ -153,11 +157,14 @@ def test_a_resumed_training_records_the_code_of_every_attempt(tmp_path, monkeypa
     checkpoint = tmp_path / stage.output / "checkpoints" / "last" / "pretrained_model"
     checkpoint.mkdir(parents=True)
     (checkpoint / "train_config.json").write_text("{}")  # an interrupted training, by code that recorded nothing
+    (checkpoint.parent / "training_state").mkdir()
+    (checkpoint.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": 2000}))
     assert stage_status(stage, tmp_path) == RESUMABLE
     monkeypatch.setattr(runner, "lerobot_resume_command", lambda output: [sys.executable, "-c", finish])
     assert run_stages([stage], tmp_path, progress=False) == [stage]
     record = json.loads((tmp_path / directory / "stage.json").read_text())
     assert record["attempts"] == [None, code_fingerprint()] and record["code"] == code_fingerprint()
+    assert record["resumed_from_step"] == 2000, "the record's seconds are of the resumed run only: say from where"
     assert (checkpoint / "train_config.json").is_file()  # resumed in place, not emptied
 
 

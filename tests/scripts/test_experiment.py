@@ -72,6 +72,9 @@ def test_every_stage_ran_a_stock_cli_and_seeds_are_recorded(smoke_run):
     assert {r["command"][0] for r in records} == STOCK_TOOLS
     seeds = json.loads((smoke_run / "plan.json").read_text())["seeds"]
     assert seeds["collect"][1] < seeds["eval"][0]
+    stages = build_stages(PLANS["smoke"])
+    published = json.loads((smoke_run / "stages.json").read_text())
+    assert published == [json.loads((smoke_run / s.directory / "stage.json").read_text()) for s in stages]
 
 
 def test_a_second_run_skips_every_done_stage(smoke_run):
@@ -81,12 +84,13 @@ def test_a_second_run_skips_every_done_stage(smoke_run):
 
 def test_report_only_rewrites_the_results_and_runs_nothing(smoke_run, monkeypatch, tmp_path):
     expected = json.loads((smoke_run / "results.json").read_text())
-    for name in ("results.json", "results.md", "means.json", "fig3.png"):
+    for name in ("results.json", "results.md", "means.json", "stages.json", "fig3.png"):
         (smoke_run / name).unlink()
     monkeypatch.setattr(experiment, "run_stages", lambda *args, **kwargs: pytest.fail("--report_only ran stages"))
     assert main(["--plan", "smoke", "--out", str(smoke_run), "--report_only"]) == 0
     assert json.loads((smoke_run / "results.json").read_text()) == expected
     assert (smoke_run / "fig3.png").read_bytes()[:4] == b"\x89PNG" and (smoke_run / "results.md").is_file()
+    assert len(json.loads((smoke_run / "stages.json").read_text())) == len(build_stages(PLANS["smoke"]))
     assert main(["--plan", "smoke", "--out", str(tmp_path / "nothing"), "--report_only"]) == 1
     assert not (tmp_path / "nothing").exists()
     before = (smoke_run / "results.json").read_text()
