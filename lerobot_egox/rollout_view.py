@@ -77,7 +77,7 @@ class Rollout:
         return bool(self.successes.any())
 
     def summary(self) -> str:
-        """One line: steps, success, final score and the mean dream cosine per offset."""
+        """One line: steps, success, final score, the final credits and the mean dream cosine per offset."""
         text = f"{len(self.actions)} steps, {'success' if self.success else 'no success'}, score {self.scores[-1]:.3f}"
         if self.credits:
             text += " (" + ", ".join(f"{name} {values[-1]:.2f}" for name, values in self.credits.items()) + ")"
@@ -204,6 +204,7 @@ def run_rollout(
     finally:
         close_envs(envs)
     steps = data[ACTION].shape[1]
+    actions = data[ACTION][0].numpy()
     rewards = data["reward"][0].numpy().astype(np.float64)
     observations = {key: value[0, :steps].numpy() for key, value in data[OBS_STR].items()}  # the last one is after
     offsets = tuple(policy.config.dream_offsets) if probe.dreams else ()
@@ -217,13 +218,13 @@ def run_rollout(
         states=observations[layout.STATE_KEY],
         state_masks=observations[layout.STATE_MASK_KEY],
         action_masks=observations[layout.ACTION_MASK_KEY],
-        actions=data[ACTION][0].numpy(),
+        actions=actions,
         chunks=np.stack(probe.chunks),
         rewards=rewards,
         successes=data["success"][0].numpy().astype(bool),
         dream_offsets=offsets,
         dream_cosines=cosines if cosines is not None else np.zeros((steps, 0)),
-        credits=replay_credits(embodiment, task, variant, seed, data[ACTION][0].numpy(), np.cumsum(rewards)),
+        credits=replay_credits(embodiment, task, variant, seed, actions, np.cumsum(rewards)),
     )
 
 

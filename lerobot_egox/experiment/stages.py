@@ -133,7 +133,14 @@ def build_stages(plan: Plan) -> list[Stage]:
         )
 
     def train(
-        name: str, dataset: Stage, policy_args: list[str], policy_type: str, steps: int, inputs, mixture=False, **info
+        name: str,
+        dataset: Stage,
+        policy_args: list[str],
+        policy_type: str,
+        steps: int,
+        inputs,
+        mixture: bool = False,
+        **info,
     ):
         def command(output: str) -> list[str]:
             return lerobot_train_command(
