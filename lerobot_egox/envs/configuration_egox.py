@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_egox import layout
@@ -105,6 +107,26 @@ class EgoXEnvConfig(EnvConfig):
         return task_group_name(self.embodiment, self.task, self.variant)
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """LeRobot's vector env, reported under the task group that names embodiment, task and variant
-        (``xarm7_sort_id``) instead of the env type, so ``eval_info.json`` and the video folders say what ran."""
-        return {self.task_group: super().create_envs(n_envs, use_async_envs)[self.type]}
+        """The vector env ``lerobot-eval`` runs, reported under the task group that names embodiment, task and
+        variant (``xarm7_sort_id``) instead of the env type, so ``eval_info.json`` and the video folders say what ran.
+
+        Each sub-env freezes once its episode ends (LeRobot's ``FreezeAfterEpisodeEnd`` under ``NEXT_STEP``
+        autoreset, as LeRobot's own benchmark envs are built): LeRobot 0.6.1's rollout counts one step past an
+        episode's end into its metrics, which under ``EnvConfig``'s default ``SAME_STEP`` autoreset is the first step
+        of a new, unseeded episode, so a success's ``sum_reward`` took in that step's reward. Frozen, that step
+        replays the terminal transition with reward 0, and a sub-env that has finished costs nothing while the
+        batch's others go on."""
+        make_one = partial(make_egox_env, self.gym_id, self.gym_kwargs, self.disable_env_checker)
+        env_fns = [freeze_after_episode_end(make_one) for _ in range(n_envs)]
+        autoreset = gym.vector.AutoresetMode.NEXT_STEP
+        if use_async_envs and n_envs > 1:
+            vec = gym.vector.AsyncVectorEnv(env_fns, context="forkserver", autoreset_mode=autoreset)
+        else:
+            vec = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=autoreset)
+        return {self.task_group: {0: vec}}
+
+
+def make_egox_env(env_id: str, kwargs: dict, disable_env_checker: bool) -> gym.Env:
+    """One EgoX env as ``EnvConfig`` makes it (a module-level function, so that a worker process imports the
+    registration before it makes one)."""
+    return gym.make(env_id, disable_env_checker=disable_env_checker, **kwargs)

@@ -1,6 +1,8 @@
 import gymnasium as gym
+import numpy as np
 import pytest
 from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import NEW_ROLLOUT_OPTION
 
 from lerobot_egox import layout
 from lerobot_egox.envs import EgoXEnvConfig
@@ -53,6 +55,31 @@ def test_create_envs_reports_the_env_under_its_embodiment_task_and_variant():
         assert observation["agent_pos"].shape == (1, layout.STATE.size)
     finally:
         envs["z1_scoop_ood"][0].close()
+
+
+def test_a_sub_env_whose_episode_has_ended_stays_frozen_until_a_new_rollout():
+    """LeRobot's rollout steps every sub-env until the batch's last episode ends and counts one step past each end:
+    an ended sub-env replays its terminal transition with reward 0 and simulates nothing (no new episode)."""
+    cfg = EgoXEnvConfig(embodiment="z1", task="scoop", image_size=(32, 32), episode_length=3)
+    env = cfg.create_envs(n_envs=2)[cfg.task_group][0]
+    sims = [sub_env.unwrapped for sub_env in env.envs]
+    action = np.zeros((2, layout.ACTION.size), dtype=np.float32)
+    try:
+        env.reset(seed=[0, 1], options={NEW_ROLLOUT_OPTION: True})
+        for _ in range(3):
+            last, _, _, truncated, _ = env.step(action)
+        assert truncated.all()
+        ended_at = [sim.data.time for sim in sims]
+        for _ in range(2):
+            observation, reward, *_ = env.step(action)
+            assert [sim.data.time for sim in sims] == ended_at
+            np.testing.assert_array_equal(observation["agent_pos"], last["agent_pos"])
+            np.testing.assert_array_equal(reward, 0.0)
+        env.reset(seed=[0, 1], options={NEW_ROLLOUT_OPTION: True})
+        env.step(action)
+        assert all(sim.data.time < end for sim, end in zip(sims, ended_at, strict=True))
+    finally:
+        env.close()
 
 
 def test_task_group_names_split_back_into_embodiment_task_and_variant():
