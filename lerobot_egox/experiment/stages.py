@@ -159,7 +159,18 @@ def build_stages(plan: Plan) -> list[Stage]:
 
         estimate = plan.train_estimate_s(policy_type, steps, mixture=mixture)
         env = plan.train_env(policy_type)
-        return graph.add("train", name, command, [dataset, *inputs], estimate, env, steps=steps, **info)
+        return graph.add(
+            "train",
+            name,
+            command,
+            [dataset, *inputs],
+            estimate,
+            env,
+            steps=steps,
+            policy_type=policy_type,
+            mixture=mixture,
+            **info,
+        )
 
     def pretraining(holdout: tuple[Target, ...]) -> dict[str, Stage]:
         held = {(t.embodiment, t.task) for t in holdout}
