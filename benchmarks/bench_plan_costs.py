@@ -67,9 +67,10 @@ def main() -> None:
         record = stage_record(stage, args.out)
         if record is None:
             continue
+        pair = (stage.info.get("embodiment"), stage.info.get("task"))
         if stage.kind == "collect":
-            group, what = f"{stage.info['embodiment']}/{stage.info['task']}", "collect frames/s"
-            value, constant = collect_rate(stage, record, args.out), COLLECT_FRAMES_PER_S[group_pair(group)]
+            group, what = "/".join(pair), "collect frames/s"
+            value, constant = collect_rate(stage, record, args.out), COLLECT_FRAMES_PER_S[pair]
         elif stage.kind == "train":
             mixture = stage.info.get("mixture", False)
             policy = stage.info["policy_type"]
@@ -77,9 +78,8 @@ def main() -> None:
             value = train_step_s(stage, record)
             constant = (plan.pretrain_step_s if mixture else {}).get(policy, plan.step_s[policy])
         elif stage.kind == "eval":
-            group, what = f"{stage.info['embodiment']}/{stage.info['task']}", "eval env steps/s, full length"
+            group, what = "/".join(pair), "eval env steps/s, full length"
             value = full_length_eval_rate(stage, record, args.out, plan)
-            pair = group_pair(group)
             constant = 1.0 / (1.0 / ENV_STEPS_PER_S[pair] + plan.policy_step_s)
         else:
             continue
@@ -94,12 +94,6 @@ def main() -> None:
             median = statistics.median(values)
             constant = planned[what][group]
             print(f"{group:24s} {median:8.3f} {constant:8.3f} {median / constant:6.2f}  ({len(values)} stages)")
-
-
-def group_pair(group: str) -> tuple[str, str]:
-    """(embodiment, task) of an ``embodiment/task`` group name."""
-    embodiment, task = group.split("/")
-    return embodiment, task
 
 
 if __name__ == "__main__":
